@@ -18,7 +18,9 @@ fail() {
     exit 2
 }
 
-command -v vng >/dev/null 2>&1 || fail "'vng' not found: install virtme-ng (pip install virtme-ng)"
+vng="$(dirname "${NEUROTRACK_PYTHON:-$repo/.venv/bin/python}")/vng"
+[[ -x "$vng" ]] || vng="$(command -v vng || true)"
+[[ -n "$vng" ]] || fail "'vng' not found: install virtme-ng (pip install virtme-ng)"
 command -v qemu-system-x86_64 >/dev/null 2>&1 || fail "'qemu-system-x86_64' not found: install qemu-system-x86"
 command -v busybox >/dev/null 2>&1 || fail "'busybox' not found (virtme-ng builds its initramfs with it): install busybox-static"
 
@@ -30,9 +32,11 @@ fi
 version="${kernel##*/vmlinuz-}"
 [[ -d "/lib/modules/$version" ]] || fail "no modules for $kernel in /lib/modules/$version (vcan is a module)"
 
-python="$(python3 -c 'import sys; print(sys.executable)' 2>/dev/null || true)"
+python="${NEUROTRACK_PYTHON:-}"
+if [[ -z "$python" && -x "$repo/.venv/bin/python" ]]; then python="$repo/.venv/bin/python"; fi
+python="$("${python:-python3}" -c 'import sys; print(sys.executable)' 2>/dev/null || true)"
 [[ -n "$python" ]] || fail "no python3 on PATH"
-"$python" -c 'import can, cantools, pytest, drivers.odrive_can' 2>/dev/null \
+"$python" -c 'import can, cantools, pytest, drivers, service' 2>/dev/null \
     || fail "$python cannot import the project and its test tools: pip install -e '.[test]'"
 
 extra=""
@@ -45,4 +49,4 @@ inner+=" && cd $(printf '%q' "$repo")"
 inner+=" && PYTHONDONTWRITEBYTECODE=1 $(printf '%q' "$python") -m pytest -m vcan tests/vcan -p no:cacheprovider -ra${extra}"
 
 echo "run_in_vm.sh: booting $kernel (takes about 25 s)" >&2
-exec vng -r "$kernel" --disable-kvm --memory 2G --cpus 2 --rwdir "$repo" --exec "$inner"
+exec "$vng" -r "$kernel" --disable-kvm --memory 2G --cpus 2 --rwdir "$repo" --exec "$inner"
