@@ -29,9 +29,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from service.recorder import Compression, Recorder
-from service.telemetry import TrackerStep
-from service.types import Pose2D, WheelFeedback, WheelSpeeds
+from service.recording.recorder import Compression, Recorder
+from service.tracking.telemetry import TrackerStep
+from service.tracking.types import Pose2D, WheelFeedback, WheelSpeeds
 
 PERIOD_S = 0.01
 

@@ -14,8 +14,9 @@ import argparse
 import time
 
 from service.config import CONFIG_DIR, ControllerConfig, build_reference, find_scenario, load_scenario
-from service.tracker import Tracker
-from service.types import Pose2D
+from service.scenarios import shipped_scenario
+from service.tracking.tracker import Tracker
+from service.tracking.types import Pose2D
 from sim.scenario import run_scenario
 
 STEPS = 20_000
@@ -52,11 +53,11 @@ def main() -> None:
 
     print("scenario throughput at 100 Hz (lock-step, ideal and realistic plants)")
     for name in ("paper-discrete", "realistic-discrete", "realistic-figure-eight"):
-        config = load_scenario(find_scenario(name))
         wall = float("inf")
         for _ in range(3):
+            scenario = shipped_scenario(name)
             start = time.perf_counter()
-            result = run_scenario(config)
+            result = run_scenario(scenario)
             wall = min(wall, time.perf_counter() - start)
         simulated_s = result.steps[-1].t_s
         print(f"  {name:<24} {simulated_s:6.1f} s simulated in {wall * 1e3:7.1f} ms "

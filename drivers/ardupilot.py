@@ -44,7 +44,7 @@ from drivers.interfaces import (
     PoseSource,
 )
 from drivers.mavlink_link import MavlinkLink, MavMessage, command_name, result_name
-from service.types import DriveCommand, Pose2D, PoseSample, Twist2D, wrap_angle_rad
+from service.tracking.types import DriveCommand, Pose2D, PoseSample, Twist2D, wrap_angle_rad
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """Role interfaces that every driver implements, and the errors drivers raise.
 
 Nothing above ``drivers/`` sees a ``can.Message`` or a MAVLink message object:
-a driver turns wire messages into the value types of :mod:`service.types` at
+a driver turns wire messages into the value types of :mod:`service.tracking.types` at
 the edge.
 
 A driver module provides a *link* (the open bus or socket, an async context
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Self
 
-from service.types import DriveCommand, PoseSample, WheelFeedback
+from service.tracking.types import DriveCommand, PoseSample, WheelFeedback
 
 #: Called by a driver for every raw frame or message it sends or receives:
 #: ``tap(topic, message)`` with a JSON-serialisable dict that includes

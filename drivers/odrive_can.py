@@ -51,8 +51,8 @@ from drivers.interfaces import (
     PoseSource,
     RawTap,
 )
-from service.kinematics import integrate_arc, twist_from_wheel_speeds
-from service.types import DriveCommand, Pose2D, PoseSample, Twist2D, WheelFeedback, WheelSpeeds
+from service.tracking.kinematics import integrate_arc, twist_from_wheel_speeds
+from service.tracking.types import DriveCommand, Pose2D, PoseSample, Twist2D, WheelFeedback, WheelSpeeds
 
 logger = logging.getLogger(__name__)
 

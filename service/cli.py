@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from service.config import ConfigError, DaemonConfig
-from service.telemetry import TrackerStep
+from service.tracking.telemetry import TrackerStep
 
 log = logging.getLogger("neurotrack")
 
@@ -36,6 +36,7 @@ def print_metrics_table(title: str, metrics: dict[str, object]) -> None:
 
 def cmd_scenario(args: argparse.Namespace) -> int:
     from service.config import find_scenario, load_scenario
+    from service.scenarios import build_scenario
     from sim.scenario import run_scenario
 
     path = find_scenario(args.scenario)
@@ -47,7 +48,7 @@ def cmd_scenario(args: argparse.Namespace) -> int:
     with contextlib.ExitStack() as stack:
         on_step = None
         if args.mcap is not None:
-            from service.recorder import Recorder
+            from service.recording.recorder import Recorder
 
             recorder = stack.enter_context(Recorder(
                 args.mcap, run_prefix=f"scenario-{config.name}",
@@ -58,7 +59,7 @@ def cmd_scenario(args: argparse.Namespace) -> int:
             def on_step(step: TrackerStep) -> None:
                 write_step(step, log_time_ns=start_ns + round(step.t_s * 1e9))
 
-        result = run_scenario(config, path.parent, on_step=on_step)
+        result = run_scenario(build_scenario(config, path.parent), on_step=on_step)
         if recorder is not None:
             for feedback in result.feedback:
                 recorder.write_feedback(feedback, log_time_ns=start_ns + round(feedback.measured_monotonic_s * 1e9))
@@ -67,7 +68,7 @@ def cmd_scenario(args: argparse.Namespace) -> int:
     metrics: dict[str, object] = {"scenario": config.name, **result.metrics, "ended_by": result.ended_by}
     plot_files: list[Path] = []
     if not args.no_plots:
-        from service.plots import plot_run
+        from service.recording.plots import plot_run
 
         out_dir = args.out / config.name
         plot_files = plot_run(result.steps, out_dir, title=f"{config.name} ({config.controller.kind})",
@@ -126,7 +127,7 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
     async with contextlib.AsyncExitStack() as stack:
         stack.callback(notifier.close)
         if config.recorder.enabled:
-            from service.recorder import Recorder, RecorderError
+            from service.recording.recorder import Recorder, RecorderError
 
             rec = config.recorder
             recorder = Recorder(Path(rec.directory), rotate_max_bytes=rec.rotate_max_bytes,
@@ -178,8 +179,8 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
 def embedded_simulator(config: DaemonConfig, base_dir: Path, faults: Sequence[Any] = ()) -> Any:
     """The simulated ODrive rover on the daemon's own (virtual) bus."""
     from service.config import resolve_path
+    from service.scenarios import plant_params
     from sim.odrive_can_sim import OdriveSimOptions, SimulatedOdriveRover
-    from sim.scenario import plant_params
 
     can = config.can
     plant = plant_params(config.sim.plant, config.rover)
@@ -284,7 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
                           help="also record the run to MCAP in this folder (default logs/)")
     scenario.set_defaults(func=cmd_scenario)
 
-    from service import mcap_recovery, review
+    from service.recording import mcap_recovery, review
 
     review_parser = verbs.add_parser("review", help="review MCAP logs: metrics per run and segment, failsafes, "
                                      "dropped messages, config, plots, CSV")

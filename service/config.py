@@ -14,7 +14,7 @@ from typing import Annotated, Any, Literal, TypeVar
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from service.control import (
+from service.tracking.control import (
     BacksteppingController,
     BacksteppingGains,
     Controller,
@@ -23,8 +23,8 @@ from service.control import (
     NeurodynamicGains,
     ShuntingParams,
 )
-from service.limits import RoverLimits
-from service.paths import (
+from service.tracking.limits import RoverLimits
+from service.tracking.paths import (
     Circle,
     Curve,
     Line,
@@ -35,9 +35,8 @@ from service.paths import (
     WaypointPath,
     compile_expression,
     figure_eight,
-    load_waypoints,
 )
-from service.types import Pose2D
+from service.tracking.types import Pose2D
 
 #: The repository's config folder (scenarios, paths, the DBC, the systemd unit).
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
@@ -186,6 +185,34 @@ def build_reference(config: TrajectoryReference | WaypointReference, base_dir: P
     return Trajectory(config.curve(base_dir), config.warp())
 
 
+def load_waypoints(path: Path) -> list[tuple[float, float]]:
+    """Read a waypoint file: YAML with ``frame: local_ned`` and ``points: [[x, y], ...]`` in metres."""
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise ConfigError(f"{path}: cannot read waypoint file: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a waypoint file is a mapping with 'frame' and 'points'")
+    frame = data.get("frame")
+    if frame != "local_ned":
+        raise ConfigError(f"{path}: frame must be 'local_ned' (x north, y east, metres), got {frame!r}")
+    points = data.get("points")
+    if not isinstance(points, list):
+        raise ConfigError(f"{path}: 'points' must be a list of [x_m, y_m] pairs")
+    parsed: list[tuple[float, float]] = []
+    for index, point in enumerate(points):
+        if not (isinstance(point, list | tuple) and len(point) == 2
+                and all(isinstance(c, int | float) and not isinstance(c, bool) for c in point)):
+            raise ConfigError(f"{path}: points[{index}] must be [x_m, y_m], got {point!r}")
+        x, y = float(point[0]), float(point[1])
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise ConfigError(f"{path}: points[{index}] is not finite: {point!r}")
+        parsed.append((x, y))
+    if len(parsed) < 2:
+        raise ConfigError(f"{path}: a waypoint path needs at least 2 points, got {len(parsed)}")
+    return parsed
+
+
 def resolve_path(name: str, base_dir: Path) -> Path:
     """A file named in a config: absolute, relative to the config file, or to ``config/``."""
     candidate = Path(name).expanduser()
@@ -201,7 +228,7 @@ def resolve_path(name: str, base_dir: Path) -> Path:
 
 
 class LimitsConfig(Model):
-    """The rover's limits, applied after any controller (see service/limits.py)."""
+    """The rover's limits, applied after any controller (see service/tracking/limits.py)."""
 
     max_speed_mps: LimitFloat = Field(math.inf, description="Largest forward speed either way.")
     max_turn_rate_radps: LimitFloat = Field(math.inf, description="Largest turn rate either way.")
@@ -401,7 +428,7 @@ class FailsafeConfig(Model):
 
 
 class RecorderConfig(Model):
-    """Recording every signal to MCAP (see service/recorder.py)."""
+    """Recording every signal to MCAP (see service/recording/recorder.py)."""
 
     enabled: bool = Field(True, description="Record the run to MCAP.")
     directory: str = Field("logs", description="Where MCAP files go (relative to the working directory).")

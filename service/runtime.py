@@ -33,16 +33,16 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from drivers.interfaces import Actuator, DriverError, PoseSource
-from service.channels import feedback_message
 from service.config import DaemonConfig
-from service.kinematics import wheel_speeds_from_twist
-from service.limits import RoverLimits, ramp_down
-from service.metrics import Metrics, MetricsAccumulator
-from service.paths import Reference, WaypointPath
+from service.recording.channels import feedback_message
 from service.systemd import SystemdNotifier
-from service.telemetry import TrackerStep
-from service.tracker import Tracker
-from service.types import DriveCommand, NonFiniteInputError, Pose2D, PoseSample, Twist2D
+from service.tracking.kinematics import wheel_speeds_from_twist
+from service.tracking.limits import RoverLimits, ramp_down
+from service.tracking.metrics import Metrics, MetricsAccumulator
+from service.tracking.paths import Reference, WaypointPath
+from service.tracking.telemetry import TrackerStep
+from service.tracking.tracker import Tracker
+from service.tracking.types import DriveCommand, NonFiniteInputError, Pose2D, PoseSample, Twist2D
 
 log = logging.getLogger("neurotrack.runtime")
 

@@ -14,9 +14,9 @@ from typing import TYPE_CHECKING
 
 from drivers.interfaces import Actuator, Link, PoseSource, RawTap
 from service.config import DaemonConfig, MissionReference, build_reference, resolve_path
-from service.paths import Reference, WaypointPath
 from service.runtime import ReferenceFactory
-from service.types import Pose2D
+from service.tracking.paths import Reference, WaypointPath
+from service.tracking.types import Pose2D
 
 if TYPE_CHECKING:  # the MAVLink driver is imported only when a MAVLink kind is chosen
     from drivers.mavlink_link import MavlinkLink

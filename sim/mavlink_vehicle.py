@@ -60,8 +60,8 @@ from typing import Any, Self
 import yaml
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from service.kinematics import wheel_speeds_from_twist
-from service.types import Pose2D, wrap_angle_rad
+from service.tracking.kinematics import wheel_speeds_from_twist
+from service.tracking.types import Pose2D, wrap_angle_rad
 from sim.plant import DiffDrivePlant, PlantParams
 
 log = logging.getLogger(__name__)

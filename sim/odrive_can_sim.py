@@ -50,7 +50,7 @@ from typing import Any, Self
 import can
 import cantools
 
-from service.types import Pose2D, WheelSpeeds
+from service.tracking.types import Pose2D, WheelSpeeds
 from sim.plant import DiffDrivePlant, PlantParams
 
 logger = logging.getLogger(__name__)

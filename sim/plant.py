@@ -18,8 +18,8 @@ import math
 import random
 from dataclasses import dataclass
 
-from service.kinematics import integrate_arc, twist_from_wheel_speeds
-from service.types import Pose2D, Twist2D, WheelSpeeds, require_finite
+from service.tracking.kinematics import integrate_arc, twist_from_wheel_speeds
+from service.tracking.types import Pose2D, Twist2D, WheelSpeeds, require_finite
 
 
 @dataclass(frozen=True, slots=True)

@@ -10,14 +10,15 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
-from service.config import CONFIG_DIR, PlantConfig, RoverConfig, ScenarioConfig, build_reference
-from service.kinematics import odometry_update
-from service.metrics import Metrics, tracking_metrics
-from service.telemetry import TrackerStep
-from service.tracker import Tracker
-from service.types import Pose2D, WheelFeedback
+from service.tracking.control import Controller
+from service.tracking.kinematics import odometry_update
+from service.tracking.limits import RoverLimits
+from service.tracking.metrics import Metrics, tracking_metrics
+from service.tracking.paths import Reference
+from service.tracking.telemetry import TrackerStep
+from service.tracking.tracker import Tracker
+from service.tracking.types import Pose2D, WheelFeedback
 from sim.plant import DiffDrivePlant, PlantParams
 
 #: The rover counts as stopped below these speeds.
@@ -26,8 +27,26 @@ STOPPED_RADPS = 1e-3
 
 
 @dataclass(frozen=True, slots=True)
+class Scenario:
+    """One lock-step run, built: the objects a scenario file describes (``service.wiring`` builds
+    them from ``config/scenarios/*.yaml``). The reference and controller hold state: one run each."""
+
+    name: str
+    reference: Reference
+    controller: Controller
+    limits: RoverLimits
+    plant: PlantParams
+    initial_pose: Pose2D
+    dt_s: float
+    duration_s: float
+    goal_tolerance_m: float
+    #: Feed the controller the pose dead-reckoned from the plant's encoders instead of the true pose.
+    odometry: bool = False
+
+
+@dataclass(frozen=True, slots=True)
 class ScenarioResult:
-    config: ScenarioConfig
+    scenario: Scenario
     steps: list[TrackerStep]
     feedback: list[WheelFeedback]
     true_poses: list[Pose2D]
@@ -36,27 +55,13 @@ class ScenarioResult:
     ended_by: str
 
 
-def plant_params(plant: PlantConfig, rover: RoverConfig) -> PlantParams:
-    """The plant of a config: its physics, with the rover's wheels (rim speeds become wheel rad/s)."""
-    R = rover.wheel_radius_m
-    return PlantParams(
-        wheel_radius_m=R, track_width_m=rover.track_width_m,
-        motor_time_constant_s=plant.motor_time_constant_s,
-        max_wheel_speed_radps=plant.max_wheel_speed_mps / R, max_wheel_accel_radps2=plant.max_wheel_accel_mps2 / R,
-        slip_fraction=plant.slip_fraction, slip_std=plant.slip_std,
-        encoder_counts_per_rev=plant.encoder_counts_per_rev, encoder_noise_rad=plant.encoder_noise_rad,
-        seed=plant.seed)
-
-
-def run_scenario(config: ScenarioConfig, base_dir: Path | None = None,
-                 on_step: Callable[[TrackerStep], None] | None = None) -> ScenarioResult:
-    """Run ``config`` to its end; ``on_step`` sees each step as it is made (e.g. a recorder).
-    ``base_dir`` resolves file names in the config (default: ``config/scenarios``)."""
-    reference = build_reference(config.reference, base_dir or CONFIG_DIR / "scenarios")
-    tracker = Tracker(reference, config.controller.build(), config.rover.rover_limits())
-    initial = config.initial_pose.to_pose()
-    plant = DiffDrivePlant(plant_params(config.plant, config.rover), initial)
-    R, D_w = config.rover.wheel_radius_m, config.rover.track_width_m
+def run_scenario(config: Scenario, on_step: Callable[[TrackerStep], None] | None = None) -> ScenarioResult:
+    """Run ``config`` to its end; ``on_step`` sees each step as it is made (e.g. a recorder)."""
+    reference = config.reference
+    tracker = Tracker(reference, config.controller, config.limits)
+    initial = config.initial_pose
+    plant = DiffDrivePlant(config.plant, initial)
+    R, D_w = config.plant.wheel_radius_m, config.plant.track_width_m
     goal = reference.goal
 
     odometry_pose = initial

@@ -12,7 +12,7 @@ from typing import Any
 from service.cli import run_daemon
 from service.config import CONFIG_DIR, DaemonConfig, parse_model
 from service.runtime import RunSummary
-from service.telemetry import TrackerStep
+from service.tracking.telemetry import TrackerStep
 from sim.odrive_can_sim import parse_fault
 
 _channels = itertools.count()

@@ -28,7 +28,7 @@ from drivers.ardupilot import (
 )
 from drivers.interfaces import DriverOperationError
 from drivers.mavlink_link import MavlinkLink
-from service.types import DriveCommand, Pose2D, Twist2D, WheelSpeeds
+from service.tracking.types import DriveCommand, Pose2D, Twist2D, WheelSpeeds
 from sim.mavlink_vehicle import SimulatedRover, VehicleSimOptions
 
 GUARD_S = 15.0

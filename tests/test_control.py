@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.control import (
+from service.tracking.control import (
     BacksteppingController,
     BacksteppingGains,
     DiscretePathController,
@@ -28,9 +28,9 @@ from service.control import (
     start_ramp,
     stop_ramp,
 )
-from service.kinematics import integrate_arc
-from service.paths import Line, TimeWarp, Trajectory
-from service.types import NonFiniteInputError, Pose2D
+from service.tracking.kinematics import integrate_arc
+from service.tracking.paths import Line, TimeWarp, Trajectory
+from service.tracking.types import NonFiniteInputError, Pose2D
 
 NEURON = ShuntingParams(A=5.0, B=3.0, D=3.0)
 GAINS = NeurodynamicGains(k2=5.0, k3=2.0, neuron=NEURON)
@@ -208,9 +208,9 @@ def test_all_outputs_are_finite_for_finite_inputs(kind: str, poses: list[tuple[f
     """Any finite pose sequence (teleporting poses, huge errors, any dt up to 1 s) gives
     finite commands and wheel speeds, with and without the rover's limits."""
     from service.config import ControllerConfig
-    from service.limits import RoverLimits
-    from service.paths import WaypointPath
-    from service.tracker import Tracker
+    from service.tracking.limits import RoverLimits
+    from service.tracking.paths import WaypointPath
+    from service.tracking.tracker import Tracker
 
     for limits in (RoverLimits(), RoverLimits(max_speed_mps=1.0, max_wheel_speed_radps=15.0, max_accel_mps2=1.0,
                                               max_ang_accel_radps2=3.0)):

@@ -123,7 +123,7 @@ def test_a_recorded_field_run_reads_back_and_reviews(tmp_path: Path) -> None:
     import jsonschema
     from mcap.reader import make_reader
 
-    from service.review import load_run
+    from service.recording.review import load_run
 
     summary, observer, _ = run(straight_config(recorder={"enabled": True, "directory": str(tmp_path)}),
                                faults=("axis-right@2.5",))

@@ -25,7 +25,7 @@ from drivers.odrive_can import (
     describe_error_frame,
     split_arbitration_id,
 )
-from service.types import DriveCommand, Twist2D, WheelSpeeds
+from service.tracking.types import DriveCommand, Twist2D, WheelSpeeds
 from sim.odrive_can_sim import OdriveSimOptions, SimulatedOdriveRover
 
 DBC_PATH = Path(__file__).resolve().parent.parent / "config" / "odrive_cansimple.dbc"

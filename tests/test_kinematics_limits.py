@@ -8,9 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.kinematics import integrate_arc, odometry_update, twist_from_wheel_speeds, wheel_speeds_from_twist
-from service.limits import RoverLimits, apply_limits, ramp_down, saturate_speed
-from service.types import NonFiniteInputError, Pose2D, Twist2D
+from service.tracking.kinematics import integrate_arc, odometry_update, twist_from_wheel_speeds, wheel_speeds_from_twist
+from service.tracking.limits import RoverLimits, apply_limits, ramp_down, saturate_speed
+from service.tracking.types import NonFiniteInputError, Pose2D, Twist2D
 
 R, D_W = 0.1, 0.5
 

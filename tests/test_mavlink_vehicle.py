@@ -22,7 +22,7 @@ from typing import Any, cast
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from service.types import Pose2D
+from service.tracking.types import Pose2D
 from sim.mavlink_vehicle import (
     MODE_AUTO,
     MODE_GUIDED,

@@ -11,8 +11,8 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from service.channels import METADATA_RECOVERY
-from service.mcap_recovery import RecoveryError, is_complete, recover, recovered_path
+from service.recording.channels import METADATA_RECOVERY
+from service.recording.mcap_recovery import RecoveryError, is_complete, recover, recovered_path
 
 MESSAGES = 400
 
@@ -170,7 +170,7 @@ def test_recovered_path() -> None:
 def test_the_recover_verb(tmp_path: Path, source: bytes) -> None:
     import io
 
-    from service.mcap_recovery import main_recover
+    from service.recording.mcap_recovery import main_recover
 
     crashed, complete, bogus = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "c.mcap"
     crashed.write_bytes(source[: len(source) // 2])

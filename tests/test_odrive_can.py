@@ -30,8 +30,8 @@ from drivers.odrive_can import (
     WheelOdometry,
     arbitration_id,
 )
-from service.kinematics import wheel_speeds_from_twist
-from service.types import DriveCommand, Pose2D, Twist2D, WheelSpeeds
+from service.tracking.kinematics import wheel_speeds_from_twist
+from service.tracking.types import DriveCommand, Pose2D, Twist2D, WheelSpeeds
 from sim.odrive_can_sim import (
     CONTROL_MODE_VELOCITY,
     ERROR_DRV_FAULT,

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from service.config import CONFIG_DIR
-from service.paths import (
+from service.config import CONFIG_DIR, load_waypoints
+from service.tracking.paths import (
     Circle,
     Line,
     TimeWarp,
@@ -16,9 +16,8 @@ from service.paths import (
     WaypointPath,
     compile_expression,
     figure_eight,
-    load_waypoints,
 )
-from service.types import Pose2D
+from service.tracking.types import Pose2D
 
 ORIGIN = Pose2D(0.0, 0.0, 0.0)
 

@@ -8,9 +8,9 @@ from pathlib import Path
 import matplotlib.image
 import pytest
 
-from service.plots import path_figure, plot_run
-from service.telemetry import TrackerStep
-from service.types import Pose2D, WheelFeedback, WheelSpeeds
+from service.recording.plots import path_figure, plot_run
+from service.tracking.telemetry import TrackerStep
+from service.tracking.types import Pose2D, WheelFeedback, WheelSpeeds
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

@@ -29,11 +29,11 @@ import jsonschema  # type: ignore[import-untyped]
 import pytest
 from mcap.reader import make_reader
 
-from service import channels
-from service.mcap_recovery import is_complete, recover
-from service.recorder import Recorder, RecorderError
-from service.telemetry import TrackerStep
-from service.types import Pose2D, WheelFeedback, WheelSpeeds
+from service.recording import channels
+from service.recording.mcap_recovery import is_complete, recover
+from service.recording.recorder import Recorder, RecorderError
+from service.tracking.telemetry import TrackerStep
+from service.tracking.types import Pose2D, WheelFeedback, WheelSpeeds
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -261,7 +261,7 @@ def test_a_full_queue_drops_and_counts_and_never_blocks(
     with recorder:
         recorder.write("/state", channels.state_message(1.0, "a", "b", "first"))
         assert entered.wait(10.0), "the writer never took the first message"
-        with caplog.at_level(logging.WARNING, logger="service.recorder"):
+        with caplog.at_level(logging.WARNING, logger="service.recording.recorder"):
             for i in range(30):  # the writer is held: 10 fit, 20 drop
                 recorder.write("/state", channels.state_message(2.0 + i, "a", "b", f"n{i}"))
             for i in range(5):  # a step is four messages, dropped as four
@@ -359,7 +359,7 @@ def test_a_full_disk_stops_recording_with_one_error_and_the_caller_goes_on(
         mount_tmpfs: Callable[[str], Path], caplog: pytest.LogCaptureFixture) -> None:
     small = mount_tmpfs("size=256k")
     recorder = Recorder(small, flush_interval_s=0.05, compression="none")
-    with caplog.at_level(logging.ERROR, logger="service.recorder"):
+    with caplog.at_level(logging.ERROR, logger="service.recording.recorder"):
         recorder.open()
         i = 0
         while recorder.failed is None and i < 200_000:
@@ -378,21 +378,21 @@ def test_a_full_disk_stops_recording_with_one_error_and_the_caller_goes_on(
     assert failure.errno == errno.ENOSPC
     assert str(recorder.files[-1]) in failure.message and "ENOSPC" in failure.message
     assert recorder.stats().messages_dropped >= dropped_before + 400
-    errors = [r for r in caplog.records if r.levelno >= logging.ERROR and r.name == "service.recorder"]
+    errors = [r for r in caplog.records if r.levelno >= logging.ERROR and r.name == "service.recording.recorder"]
     assert len(errors) == 1, [r.getMessage() for r in errors]
 
 
 _FSIZE_CHILD = textwrap.dedent("""
     import json, logging, resource, signal, sys, time
     from pathlib import Path
-    from service.recorder import Recorder
-    from service.telemetry import TrackerStep
-    from service.types import Pose2D, WheelSpeeds
+    from service.recording.recorder import Recorder
+    from service.tracking.telemetry import TrackerStep
+    from service.tracking.types import Pose2D, WheelSpeeds
 
     errors = []
     class Count(logging.Handler):
         def emit(self, record):
-            if record.levelno >= logging.ERROR and record.name == "service.recorder":
+            if record.levelno >= logging.ERROR and record.name == "service.recording.recorder":
                 errors.append(record.getMessage())
     logging.getLogger().addHandler(Count())
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
@@ -433,9 +433,9 @@ def test_a_file_size_limit_stops_recording_with_one_error(tmp_path: Path) -> Non
 _KILLED_CHILD = textwrap.dedent("""
     import sys, time
     from pathlib import Path
-    from service.recorder import Recorder
-    from service.telemetry import TrackerStep
-    from service.types import Pose2D, WheelSpeeds
+    from service.recording.recorder import Recorder
+    from service.tracking.telemetry import TrackerStep
+    from service.tracking.types import Pose2D, WheelSpeeds
 
     recorder = Recorder(Path(sys.argv[1]), flush_interval_s=float(sys.argv[2]), fsync_interval_s=1.0,
                         recover_on_start=False)

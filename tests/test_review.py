@@ -11,13 +11,13 @@ from typing import Any
 
 import pytest
 
-from service import channels
-from service.mcap_recovery import recover
-from service.metrics import tracking_metrics
-from service.recorder import Recorder
-from service.review import load_run, main_review, split_segments
-from service.telemetry import TrackerStep
-from service.types import Pose2D, WheelFeedback, WheelSpeeds
+from service.recording import channels
+from service.recording.mcap_recovery import recover
+from service.recording.recorder import Recorder
+from service.recording.review import load_run, main_review, split_segments
+from service.tracking.metrics import tracking_metrics
+from service.tracking.telemetry import TrackerStep
+from service.tracking.types import Pose2D, WheelFeedback, WheelSpeeds
 
 T0_NS = 1_800_000_000 * 10**9
 

@@ -10,8 +10,9 @@ import pytest
 
 from service.cli import main
 from service.config import CONFIG_DIR, build_reference, find_scenario, load_scenario
-from service.tracker import Tracker
-from service.types import NonFiniteInputError, Pose2D
+from service.scenarios import build_scenario, shipped_scenario
+from service.tracking.tracker import Tracker
+from service.tracking.types import NonFiniteInputError, Pose2D
 from sim.scenario import ScenarioResult, run_scenario
 
 PAPER = ["paper-straight", "paper-circle", "paper-circle-backstepping", "paper-discrete",
@@ -24,7 +25,7 @@ _cache: dict[str, ScenarioResult] = {}
 
 def run(name: str) -> ScenarioResult:
     if name not in _cache:
-        _cache[name] = run_scenario(load_scenario(find_scenario(name)))
+        _cache[name] = run_scenario(shipped_scenario(name))
     return _cache[name]
 
 
@@ -70,21 +71,21 @@ def test_backstepping_starts_with_a_velocity_jump() -> None:
 
 
 def test_neuron_stays_bounded_with_a_very_large_error() -> None:
-    result = run("large-error")
-    B = result.config.controller.B
+    result, config = run("large-error"), load_scenario(find_scenario("large-error"))
+    B = config.controller.B
     assert all(abs(step.v_s_mps or 0.0) <= B for step in result.steps)
     assert result.metrics["settle_time_s"] is not None
-    assert result.metrics["peak_accel_mps2"] <= result.config.rover.limits.max_accel_mps2 + 1e-9
+    assert result.metrics["peak_accel_mps2"] <= config.rover.limits.max_accel_mps2 + 1e-9
 
 
 @pytest.mark.parametrize("name", ["realistic-discrete", "realistic-figure-eight"])
 def test_realistic_scenarios_respect_the_limits_and_track(name: str) -> None:
-    result = run(name)
-    limits = result.config.rover.limits
+    result, config = run(name), load_scenario(find_scenario(name))
+    limits = config.rover.limits
     for step in result.steps[1:]:
         assert abs(step.v_c_mps) <= limits.max_speed_mps + 1e-9
         for wheel in (step.wheels.left_radps, step.wheels.right_radps):
-            assert abs(wheel) * result.config.rover.wheel_radius_m <= limits.max_wheel_speed_mps + 1e-9
+            assert abs(wheel) * config.rover.wheel_radius_m <= limits.max_wheel_speed_mps + 1e-9
     assert result.metrics["peak_accel_mps2"] <= limits.max_accel_mps2 + 1e-9
     assert result.metrics["rms_cross_track_m"] < 0.2
     assert result.metrics["final_pos_error_m"] < 0.1
@@ -93,7 +94,7 @@ def test_realistic_scenarios_respect_the_limits_and_track(name: str) -> None:
 def test_runs_repeat_with_the_same_seed() -> None:
     config = load_scenario(find_scenario("realistic-discrete"))
     config = config.model_copy(update={"duration_s": 5.0})
-    first, second = run_scenario(config), run_scenario(config)
+    first, second = run_scenario(build_scenario(config)), run_scenario(build_scenario(config))
     assert first.true_poses == second.true_poses
 
 
@@ -133,7 +134,7 @@ def test_scenario_cli_names_a_bad_field(tmp_path: Path, capsys: pytest.CaptureFi
 
 
 def test_scenario_mcap_holds_the_channels_of_a_field_run(tmp_path: Path) -> None:
-    from service.review import load_run
+    from service.recording.review import load_run
 
     assert main(["scenario", "realistic-discrete", "--json", "--no-plots", "--mcap", str(tmp_path)]) == 0
     run_log = load_run(sorted(tmp_path.glob("*.mcap")))

@@ -25,8 +25,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Final
 
-from service.telemetry import TrackerStep
-from service.types import Pose2D, WheelFeedback, WheelSpeeds
+from service.tracking.telemetry import TrackerStep
+from service.tracking.types import Pose2D, WheelFeedback, WheelSpeeds
 
 JsonObject = dict[str, Any]
 
@@ -249,7 +249,7 @@ TRACKER_STEP_SCHEMA: Final = _object(
         "controller": _STRING,
     },
     title="neurotrack.TrackerStep",
-    description="One control step, in the paper's symbols (service.telemetry.TrackerStep)",
+    description="One control step, in the paper's symbols (service.tracking.telemetry.TrackerStep)",
 )
 
 WHEEL_FEEDBACK_SCHEMA: Final = _object(
@@ -260,7 +260,7 @@ WHEEL_FEEDBACK_SCHEMA: Final = _object(
         "right_pos_rad": _NULLABLE_NUMBER,
     },
     title="neurotrack.WheelFeedback",
-    description="Measured wheel speeds and positions (service.types.WheelFeedback)",
+    description="Measured wheel speeds and positions (service.tracking.types.WheelFeedback)",
 )
 
 WHEEL_COMMAND_SCHEMA: Final = _object(
@@ -306,7 +306,7 @@ RECORDER_STATS_SCHEMA: Final = _object(
 SUMMARY_SCHEMA: Final[JsonObject] = {
     "type": "object",
     "title": "neurotrack.Summary",
-    "description": "The end-of-run summary: the tracking metrics (service.metrics) and what the "
+    "description": "The end-of-run summary: the tracking metrics (service.tracking.metrics) and what the "
                    "writer adds (scenario name, how the run ended, failsafes, counters)",
     "properties": {"t_monotonic_s": _described(_NUMBER, "when the summary was made, monotonic s")},
     "additionalProperties": True,

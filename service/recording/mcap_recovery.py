@@ -44,7 +44,7 @@ from mcap.records import (
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from service.channels import METADATA_RECOVERY
+from service.recording.channels import METADATA_RECOVERY
 
 logger = logging.getLogger(__name__)
 

@@ -23,8 +23,8 @@ import numpy.typing as npt
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from service.telemetry import TrackerStep
-from service.types import WheelFeedback
+from service.tracking.telemetry import TrackerStep
+from service.tracking.types import WheelFeedback
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -12,7 +12,7 @@ The writer thread calls it every ``flush_interval_s``, so a process killed
 with SIGKILL leaves a file whose data up to the last flush is in the kernel;
 ``os.fsync`` every ``fsync_interval_s`` bounds what a power cut loses. Such a
 file has no summary or footer; on the next start the recorder recovers it
-(:mod:`service.mcap_recovery`) into ``<name>.recovered.mcap`` and, once that
+(:mod:`service.recording.mcap_recovery`) into ``<name>.recovered.mcap`` and, once that
 file is complete and fsync'd, deletes the original. A file that cannot be
 recovered (not MCAP, no header) is renamed ``<name>.unrecoverable`` and kept.
 Files being written are held with an exclusive ``flock``, so a recorder never
@@ -48,10 +48,10 @@ from typing import IO, Any, Final, Literal, Self
 
 from mcap.writer import CompressionType, Writer
 
-from service import channels
-from service.mcap_recovery import RecoveryError, is_complete, recover, recovered_path
-from service.telemetry import TrackerStep
-from service.types import WheelFeedback
+from service.recording import channels
+from service.recording.mcap_recovery import RecoveryError, is_complete, recover, recovered_path
+from service.tracking.telemetry import TrackerStep
+from service.tracking.types import WheelFeedback
 
 logger = logging.getLogger(__name__)
 
@@ -368,7 +368,7 @@ class Recorder:
         )
 
     def write(self, topic: str, message: dict[str, Any], log_time_ns: int | None = None) -> None:
-        """Queue one message on ``topic`` (one of :data:`service.channels.CHANNELS`).
+        """Queue one message on ``topic`` (one of :data:`service.recording.channels.CHANNELS`).
 
         Never blocks, never raises. The recorder takes the dict over: the caller must
         not change it afterwards. ``log_time_ns`` defaults to the wall clock now.
@@ -617,7 +617,7 @@ class Recorder:
                 encoded = [(t, channels.encode(m)) for t, m in channels.step_messages(payload, log_time_ns)]
             else:
                 if topic not in channels.CHANNELS:
-                    raise ValueError(f"unknown topic {topic!r} (not in service.channels.CHANNELS)")
+                    raise ValueError(f"unknown topic {topic!r} (not in service.recording.channels.CHANNELS)")
                 encoded = [(topic, channels.encode(payload))]
         except (TypeError, ValueError, AttributeError) as exc:
             with self._lock:

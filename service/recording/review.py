@@ -5,10 +5,10 @@ ordered by time), a file the recorder recovered, or a file a crash left
 incomplete (its complete records are read, with a warning). A log that holds
 only some channels is reviewed for what it has.
 
-Prints the tracking metrics (:func:`service.metrics.tracking_metrics`) for the
+Prints the tracking metrics (:func:`service.tracking.metrics.tracking_metrics`) for the
 run and for each tracking segment, the failsafe events, the state
 transitions, the recorder's dropped-message count and the run's
-configuration; writes the plots of :mod:`service.plots`, and with ``--csv``
+configuration; writes the plots of :mod:`service.recording.plots`, and with ``--csv``
 the time series as CSV.
 
 A *segment* is a contiguous stretch of ``/tracker/step`` records: a new one
@@ -38,11 +38,11 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Metadata
 
-from service import channels
-from service.mcap_recovery import RecoveryError, Salvage, is_complete
-from service.metrics import tracking_metrics
-from service.telemetry import TrackerStep
-from service.types import WheelFeedback
+from service.recording import channels
+from service.recording.mcap_recovery import RecoveryError, Salvage, is_complete
+from service.tracking.metrics import tracking_metrics
+from service.tracking.telemetry import TrackerStep
+from service.tracking.types import WheelFeedback
 
 logger = logging.getLogger(__name__)
 
@@ -327,7 +327,7 @@ def review(paths: Sequence[Path], *, out_dir: Path | None = None, write_plots: b
         return result
     target = out_dir if out_dir is not None else run.files[0].with_name(run.files[0].stem + ".review")
     if write_plots and run.steps:
-        from service.plots import plot_run  # matplotlib loads only when plots are asked for
+        from service.recording.plots import plot_run  # matplotlib loads only when plots are asked for
 
         title = run.files[0].stem
         if len(segments) == 1:

@@ -5,7 +5,7 @@ measured ``dt_s``. Symbols are the paper's: ``e_D, e_L, e_theta`` the local
 error (3), ``v_d, w_d`` the desired velocities, ``v_s`` the shunting neuron of
 (16)/(29), ``beta`` the heading neuron of (30).
 
-The frame is local NED (see :mod:`service.types`); the equations hold
+The frame is local NED (see :mod:`service.tracking.types`); the equations hold
 unchanged in it.
 """
 
@@ -15,7 +15,7 @@ import math
 from dataclasses import dataclass
 from typing import Protocol
 
-from service.types import Pose2D, require_finite, wrap_angle_rad
+from service.tracking.types import Pose2D, require_finite, wrap_angle_rad
 
 # --- (3): the local tracking error ------------------------------------------------
 

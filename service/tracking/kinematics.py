@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 
-from service.types import Pose2D, Twist2D, WheelSpeeds, require_finite, wrap_angle_rad
+from service.tracking.types import Pose2D, Twist2D, WheelSpeeds, require_finite, wrap_angle_rad
 
 #: Below this heading change over one step, the arc is integrated as a straight
 #: segment (the series of sin(x)/x), where dividing by w would lose precision.

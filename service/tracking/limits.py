@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from service.types import Twist2D, require_finite
+from service.tracking.types import Twist2D, require_finite
 
 
 @dataclass(frozen=True, slots=True)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from service.telemetry import TrackerStep
+from service.tracking.telemetry import TrackerStep
 
 #: A run has settled once the position error stays under this ...
 SETTLE_POS_M = 0.05

@@ -23,13 +23,10 @@ import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Protocol
 
-import yaml
-
-from service.control import desired_angular_velocity, desired_forward_velocity, start_ramp, stop_ramp
-from service.types import Pose2D, require_finite
+from service.tracking.control import desired_angular_velocity, desired_forward_velocity, start_ramp, stop_ramp
+from service.tracking.types import Pose2D, require_finite
 
 
 @dataclass(slots=True)
@@ -376,32 +373,3 @@ class WaypointPath:
         self._v_r = self.ramped_speed(t_s)
         finished = self.s_d_m >= self.length_m
         return DesiredState(self.pose_at(self.s_d_m), self._v_r, 0.0, finished, self.length_m - self.s_d_m)
-
-
-def load_waypoints(path: Path) -> list[tuple[float, float]]:
-    """Read a waypoint file: YAML with ``frame: local_ned`` and ``points: [[x, y], ...]`` in metres."""
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise ValueError(f"{path}: cannot read waypoint file: {exc}") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: a waypoint file is a mapping with 'frame' and 'points'")
-    frame = data.get("frame")
-    if frame != "local_ned":
-        raise ValueError(f"{path}: frame must be 'local_ned' (x north, y east, metres), got {frame!r}")
-    points = data.get("points")
-    if not isinstance(points, list):
-        raise ValueError(f"{path}: 'points' must be a list of [x_m, y_m] pairs")
-    parsed: list[tuple[float, float]] = []
-    for index, point in enumerate(points):
-        if not (isinstance(point, list | tuple) and len(point) == 2
-                and all(isinstance(c, int | float) and not isinstance(c, bool) for c in point)):
-            raise ValueError(f"{path}: points[{index}] must be [x_m, y_m], got {point!r}")
-        x, y = float(point[0]), float(point[1])
-        if not (math.isfinite(x) and math.isfinite(y)):
-            raise ValueError(f"{path}: points[{index}] is not finite: {point!r}")
-        parsed.append((x, y))
-    if len(parsed) < 2:
-        raise ValueError(f"{path}: a waypoint path needs at least 2 points, got {len(parsed)}")
-    return parsed
-

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from service.types import Pose2D, WheelSpeeds
+from service.tracking.types import Pose2D, WheelSpeeds
 
 
 @dataclass(slots=True)

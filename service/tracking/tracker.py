@@ -7,12 +7,12 @@ the tracking time, and integrates with the measured time since the last step.
 
 from __future__ import annotations
 
-from service.control import Controller, local_error
-from service.kinematics import wheel_speeds_from_twist
-from service.limits import RoverLimits, apply_limits
-from service.paths import Reference
-from service.telemetry import TrackerStep
-from service.types import Pose2D, Twist2D, require_finite
+from service.tracking.control import Controller, local_error
+from service.tracking.kinematics import wheel_speeds_from_twist
+from service.tracking.limits import RoverLimits, apply_limits
+from service.tracking.paths import Reference
+from service.tracking.telemetry import TrackerStep
+from service.tracking.types import Pose2D, Twist2D, require_finite
 
 
 class Tracker:
@@ -26,7 +26,7 @@ class Tracker:
     def step(self, t_s: float, pose: Pose2D, pose_measured_monotonic_s: float) -> TrackerStep:
         """Compute the command for tracking time ``t_s`` from the measured ``pose``.
 
-        Raises :class:`service.types.NonFiniteInputError` for a NaN or infinite
+        Raises :class:`service.tracking.types.NonFiniteInputError` for a NaN or infinite
         pose or time, before any state changes: a bad input never becomes a command.
         """
         require_finite("tracker step", "t_s x_c y_c theta_c", t_s, pose.x_m, pose.y_m, pose.theta_rad)

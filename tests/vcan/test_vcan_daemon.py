@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from service.review import load_run
+from service.recording.review import load_run
 
 CHANNEL = "vcan0"
 

@@ -21,7 +21,7 @@ from typing import Any
 import pytest
 
 from drivers.odrive_can import AxisConfig, AxisState, OdriveCanLink, OdriveWheels, WheelOdometry
-from service.types import DriveCommand, Pose2D, Twist2D, WheelSpeeds
+from service.tracking.types import DriveCommand, Pose2D, Twist2D, WheelSpeeds
 
 REPO = Path(__file__).resolve().parents[2]
 DBC_PATH = REPO / "config" / "odrive_cansimple.dbc"
