@@ -118,7 +118,8 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
     import contextlib
     import signal
 
-    from service.runtime import ControlLoop, TeeTelemetry, run_until_done
+    from service.runtime import ControlLoop, run_until_done
+    from service.sinks import TeeTelemetry
     from service.systemd import SystemdNotifier
     from service.wiring import assemble
 

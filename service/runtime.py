@@ -30,11 +30,14 @@ import math
 import time
 from collections.abc import Awaitable, Callable, Coroutine
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 from drivers.interfaces import Actuator, DriverError, PoseSource
 from service.config import DaemonConfig
+from service.failsafes import Ending, FailsafeMonitor
 from service.recording.channels import feedback_message
+from service.schedule import FixedRateSchedule
+from service.sinks import NoTelemetry, Telemetry
 from service.systemd import SystemdNotifier
 from service.tracking.kinematics import wheel_speeds_from_twist
 from service.tracking.limits import RoverLimits, ramp_down
@@ -55,50 +58,6 @@ class State(enum.Enum):
     IDLE = "idle"
 
 
-class Telemetry(Protocol):
-    """What the loop records to (the MCAP recorder, or nothing)."""
-
-    def write(self, topic: str, message: dict[str, Any], log_time_ns: int | None = None) -> None: ...
-
-    def write_step(self, step: TrackerStep) -> None: ...
-
-    @property
-    def failed(self) -> object | None:
-        """Why recording stopped (printable), or None while it works."""
-        ...
-
-
-class NoTelemetry:
-    def write(self, topic: str, message: dict[str, Any], log_time_ns: int | None = None) -> None:
-        pass
-
-    def write_step(self, step: TrackerStep) -> None:
-        pass
-
-    @property
-    def failed(self) -> object | None:
-        return None
-
-
-class TeeTelemetry:
-    """Sends every record to several sinks (the recorder, and a test's observer)."""
-
-    def __init__(self, *sinks: Telemetry) -> None:
-        self.sinks = sinks
-
-    def write(self, topic: str, message: dict[str, Any], log_time_ns: int | None = None) -> None:
-        for sink in self.sinks:
-            sink.write(topic, message, log_time_ns)
-
-    def write_step(self, step: TrackerStep) -> None:
-        for sink in self.sinks:
-            sink.write_step(step)
-
-    @property
-    def failed(self) -> object | None:
-        return next((sink.failed for sink in self.sinks if sink.failed is not None), None)
-
-
 #: Exit codes of ``neurotrack run``.
 EXIT_OK = 0
 EXIT_FAILSAFE = 1
@@ -115,14 +74,6 @@ class RunSummary:
     overruns: int = 0
     cycles: int = 0
     tracker_steps: int = 0
-
-
-@dataclass(frozen=True)
-class Ending:
-    """Why tracking ended: ``kind`` is finished, stop_request, failsafe or takeover."""
-
-    cause: str
-    kind: str
 
 
 class StartupError(Exception):
@@ -153,9 +104,9 @@ class ControlLoop:
         self._armed = False
         self._last_command = Twist2D(0.0, 0.0)
         self._last_command_s = clock()
-        self._wheel_off_since: float | None = None
         self._last_progress_s = -math.inf
-        self._next_deadline_s = 0.0
+        self.schedule = FixedRateSchedule(self.period_s, clock, self.notifier)
+        self.failsafes = FailsafeMonitor(config, pose_source, actuator, self.telemetry, lambda: self._last_command)
         self._metrics = MetricsAccumulator()
         self._last_feedback_s: float | None = None
 
@@ -176,6 +127,7 @@ class ControlLoop:
             log.error("start-up failed: %s", exc)
         finally:
             await self._safe_stop()
+            self.summary.cycles, self.summary.overruns = self.schedule.cycles, self.schedule.overruns
         return self.summary
 
     # --- the run ----------------------------------------------------------------------
@@ -243,11 +195,11 @@ class ControlLoop:
         """Track until something ends it."""
         t0 = self.clock()
         finished_at: float | None = None
-        self._next_deadline_s = t0
+        self.schedule.restart(t0)
         while True:
-            now = await self._wait_for_deadline()
+            now = await self.schedule.wait_for_deadline()
             sample = self.pose_source.latest()
-            failure = self._check(now, sample)
+            failure = self.failsafes.check(now, sample)
             if failure is not None:
                 return failure
             assert sample is not None
@@ -275,58 +227,14 @@ class ControlLoop:
             if self.stop_requested:
                 return Ending(self.stop_requested, "stop_request")
 
-    def _check(self, now: float, sample: PoseSample | None) -> Ending | None:
-        """Every failsafe condition, in order of precedence."""
-        actuator_fault, pose_fault = self.actuator.fault(), self.pose_source.fault()
-        if actuator_fault is not None or pose_fault is not None:
-            # Both are named when both are up (an autopilot reboot is also a mode change).
-            causes = [f"{self.pose_source.name}: {pose_fault.cause}" if pose_fault else "",
-                      f"{self.actuator.name}: {actuator_fault.cause}" if actuator_fault else ""]
-            takeover = actuator_fault is not None and actuator_fault.takeover
-            return Ending("; ".join(c for c in causes if c), "takeover" if takeover else "failsafe")
-        if sample is None:
-            return Ending(f"no pose from {self.pose_source.name}", "failsafe")
-        age_s = now - sample.measured_monotonic_s
-        if age_s > self.config.failsafe.pose_stale_s:
-            return Ending(f"pose stale: newest from {self.pose_source.name} is {age_s:.3f} s old "
-                          f"(limit {self.config.failsafe.pose_stale_s} s)", "failsafe")
-        not_following = self._wheels_not_following(now)
-        if not_following is not None:
-            return Ending(not_following, "failsafe")
-        failed = self.telemetry.failed
-        if failed is not None and self.config.recorder.stop_on_error:
-            return Ending(f"recorder failed: {failed}", "failsafe")
-        return None
-
-    def _wheels_not_following(self, now: float) -> str | None:
-        feedback = self.actuator.feedback()
-        if feedback is None:
-            return None
-        R = self.config.rover.wheel_radius_m
-        commanded = wheel_speeds_from_twist(self._last_command.v_mps, self._last_command.w_radps, R,
-                                            self.config.rover.track_width_m)
-        errors = {"left": (commanded.left_radps, feedback.speeds.left_radps),
-                  "right": (commanded.right_radps, feedback.speeds.right_radps)}
-        worst_side, (worst_cmd, worst_meas) = max(errors.items(), key=lambda kv: abs(kv[1][0] - kv[1][1]))
-        if abs(worst_cmd - worst_meas) * R <= self.config.failsafe.wheel_follow_tolerance_mps:
-            self._wheel_off_since = None
-            return None
-        if self._wheel_off_since is None:
-            self._wheel_off_since = now
-            return None
-        if now - self._wheel_off_since < self.config.failsafe.wheel_follow_time_s:
-            return None
-        return (f"{worst_side} wheel not following its command: commanded {worst_cmd * R:.2f} m/s, measured "
-                f"{worst_meas * R:.2f} m/s for {now - self._wheel_off_since:.2f} s")
-
     async def _stop_smoothly(self, ending: Ending) -> None:
         """Decelerate to zero within the acceleration limits, then disarm."""
         cause = ending.cause
         self._transition(State.STOPPING, cause)
         started = self.clock()
-        self._next_deadline_s = started
+        self.schedule.restart(started)
         while self._last_command != Twist2D(0.0, 0.0):
-            now = await self._wait_for_deadline()
+            now = await self.schedule.wait_for_deadline()
             if now - started > self.config.failsafe.stop_timeout_s:
                 log.warning("smooth stop took longer than %.1f s; idling the axes", self.config.failsafe.stop_timeout_s)
                 break
@@ -339,24 +247,6 @@ class ControlLoop:
         self._finish(EXIT_FAILSAFE if ending.kind == "failsafe" else EXIT_OK, cause)
 
     # --- pieces -----------------------------------------------------------------------
-
-    async def _wait_for_deadline(self) -> float:
-        """Sleep to the next absolute deadline; count and skip cycles that were missed."""
-        self._next_deadline_s += self.period_s
-        now = self.clock()
-        delay = self._next_deadline_s - now
-        if delay > 0.0:
-            await asyncio.sleep(delay)
-        else:
-            await asyncio.sleep(0)  # let the drivers run even when late
-            if -delay > self.period_s:
-                missed = int(-delay / self.period_s)
-                self.summary.overruns += missed
-                self._next_deadline_s += missed * self.period_s
-        self.summary.cycles += 1
-        now = self.clock()
-        self.notifier.feed_watchdog(now)
-        return now
 
     async def _await_ticking(self, awaitable: Awaitable[Any], deadline_s: float, what: str) -> Any:
         """Await ``awaitable`` while feeding the watchdog and watching for a stop request."""

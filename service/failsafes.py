@@ -1,0 +1,81 @@
+"""Every condition that ends tracking other than the path itself, checked once per control cycle.
+
+In order of precedence: a device fault (a takeover when the actuator says so), no pose, a stale pose,
+a wheel that does not follow its command, a failed recorder when so configured.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from drivers.interfaces import Actuator, PoseSource
+from service.config import DaemonConfig
+from service.sinks import Telemetry
+from service.tracking.kinematics import wheel_speeds_from_twist
+from service.tracking.types import PoseSample, Twist2D
+
+
+@dataclass(frozen=True)
+class Ending:
+    """Why tracking ended: ``kind`` is finished, stop_request, failsafe or takeover."""
+
+    cause: str
+    kind: str
+
+
+class FailsafeMonitor:
+    def __init__(self, config: DaemonConfig, pose_source: PoseSource, actuator: Actuator, telemetry: Telemetry,
+                 last_command: Callable[[], Twist2D]) -> None:
+        self.config = config
+        self.pose_source = pose_source
+        self.actuator = actuator
+        self.telemetry = telemetry
+        self.last_command = last_command
+        self._wheel_off_since: float | None = None
+
+    def check(self, now: float, sample: PoseSample | None) -> Ending | None:
+        """The first failsafe condition that holds at ``now``, or None."""
+        actuator_fault, pose_fault = self.actuator.fault(), self.pose_source.fault()
+        if actuator_fault is not None or pose_fault is not None:
+            # Both are named when both are up (an autopilot reboot is also a mode change).
+            causes = [f"{self.pose_source.name}: {pose_fault.cause}" if pose_fault else "",
+                      f"{self.actuator.name}: {actuator_fault.cause}" if actuator_fault else ""]
+            takeover = actuator_fault is not None and actuator_fault.takeover
+            return Ending("; ".join(c for c in causes if c), "takeover" if takeover else "failsafe")
+        if sample is None:
+            return Ending(f"no pose from {self.pose_source.name}", "failsafe")
+        age_s = now - sample.measured_monotonic_s
+        if age_s > self.config.failsafe.pose_stale_s:
+            return Ending(f"pose stale: newest from {self.pose_source.name} is {age_s:.3f} s old "
+                          f"(limit {self.config.failsafe.pose_stale_s} s)", "failsafe")
+        not_following = self.wheels_not_following(now)
+        if not_following is not None:
+            return Ending(not_following, "failsafe")
+        failed = self.telemetry.failed
+        if failed is not None and self.config.recorder.stop_on_error:
+            return Ending(f"recorder failed: {failed}", "failsafe")
+        return None
+
+    def wheels_not_following(self, now: float) -> str | None:
+        """Why a wheel is not following its command (off by more than the tolerance for longer than the
+        configured time), or None."""
+        feedback = self.actuator.feedback()
+        if feedback is None:
+            return None
+        R = self.config.rover.wheel_radius_m
+        command = self.last_command()
+        commanded = wheel_speeds_from_twist(command.v_mps, command.w_radps, R, self.config.rover.track_width_m)
+        errors = {"left": (commanded.left_radps, feedback.speeds.left_radps),
+                  "right": (commanded.right_radps, feedback.speeds.right_radps)}
+        worst_side, (worst_cmd, worst_meas) = max(errors.items(), key=lambda kv: abs(kv[1][0] - kv[1][1]))
+        if abs(worst_cmd - worst_meas) * R <= self.config.failsafe.wheel_follow_tolerance_mps:
+            self._wheel_off_since = None
+            return None
+        if self._wheel_off_since is None:
+            self._wheel_off_since = now
+            return None
+        if now - self._wheel_off_since < self.config.failsafe.wheel_follow_time_s:
+            return None
+        return (f"{worst_side} wheel not following its command: commanded {worst_cmd * R:.2f} m/s, measured "
+                f"{worst_meas * R:.2f} m/s for {now - self._wheel_off_since:.2f} s")

@@ -1,0 +1,51 @@
+"""Where the control loop's records go: the MCAP recorder, a live view, a test's observer, or nowhere."""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+from service.tracking.telemetry import TrackerStep
+
+
+class Telemetry(Protocol):
+    """What the loop records to. Writes never block the loop (a sink queues and works elsewhere)."""
+
+    def write(self, topic: str, message: dict[str, Any], log_time_ns: int | None = None) -> None: ...
+
+    def write_step(self, step: TrackerStep) -> None: ...
+
+    @property
+    def failed(self) -> object | None:
+        """Why recording stopped (printable), or None while it works."""
+        ...
+
+
+class NoTelemetry:
+    def write(self, topic: str, message: dict[str, Any], log_time_ns: int | None = None) -> None:
+        pass
+
+    def write_step(self, step: TrackerStep) -> None:
+        pass
+
+    @property
+    def failed(self) -> object | None:
+        return None
+
+
+class TeeTelemetry:
+    """Sends every record to several sinks (the recorder, and a test's observer)."""
+
+    def __init__(self, *sinks: Telemetry) -> None:
+        self.sinks = sinks
+
+    def write(self, topic: str, message: dict[str, Any], log_time_ns: int | None = None) -> None:
+        for sink in self.sinks:
+            sink.write(topic, message, log_time_ns)
+
+    def write_step(self, step: TrackerStep) -> None:
+        for sink in self.sinks:
+            sink.write_step(step)
+
+    @property
+    def failed(self) -> object | None:
+        return next((sink.failed for sink in self.sinks if sink.failed is not None), None)
