@@ -181,7 +181,7 @@ def embedded_simulator(config: DaemonConfig, base_dir: Path, faults: Sequence[An
     """The simulated ODrive rover on the daemon's own (virtual) bus."""
     from service.config import resolve_path
     from service.scenarios import plant_params
-    from sim.odrive_can_sim import OdriveSimOptions, SimulatedOdriveRover
+    from sim.odrive import OdriveSimOptions, SimulatedOdriveRover
 
     can = config.can
     plant = plant_params(config.sim.plant, config.rover)
@@ -227,7 +227,7 @@ def cmd_sim(rest: list[str]) -> int:
     if mavlink:
         from sim import mavlink_vehicle as module
     else:
-        from sim import odrive_can_sim as module  # type: ignore[no-redef]
+        from sim import odrive as module  # type: ignore[no-redef]
     parser = argparse.ArgumentParser(prog="neurotrack sim" + (" --mavlink" if mavlink else ""),
                                      description=module.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--log-level", default=None, help="DEBUG, INFO (default), WARNING, ERROR")

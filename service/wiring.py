@@ -35,7 +35,7 @@ class Assembly:
 
 
 def _odrive_link(config: DaemonConfig, base_dir: Path, tap: RawTap | None) -> Link:
-    from drivers.odrive_can import AxisConfig, OdriveCanLink
+    from drivers.odrive import AxisConfig, OdriveCanLink
 
     can = config.can
     return OdriveCanLink(
@@ -76,7 +76,7 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
 
     pose_source: PoseSource
     if config.pose_source.kind == "wheel_odometry":
-        from drivers.odrive_can import OdriveCanLink, WheelOdometry
+        from drivers.odrive import OdriveCanLink, WheelOdometry
 
         can_link = links["can"]
         assert isinstance(can_link, OdriveCanLink)
@@ -95,7 +95,7 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
 
     actuator: Actuator
     if config.actuator.kind == "odrive":
-        from drivers.odrive_can import OdriveCanLink, OdriveWheels
+        from drivers.odrive import OdriveCanLink, OdriveWheels
 
         can_link = links["can"]
         assert isinstance(can_link, OdriveCanLink)

@@ -13,7 +13,7 @@ from service.cli import run_daemon
 from service.config import CONFIG_DIR, DaemonConfig, parse_model
 from service.runtime import RunSummary
 from service.tracking.telemetry import TrackerStep
-from sim.odrive_can_sim import parse_fault
+from sim.odrive import parse_fault
 
 _channels = itertools.count()
 

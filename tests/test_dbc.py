@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers.interfaces import DriverInitError
-from drivers.odrive_can import (
+from drivers.odrive import (
     REQUIRED_MESSAGES,
     AxisConfig,
     CanSimpleCodec,
@@ -26,7 +26,7 @@ from drivers.odrive_can import (
     split_arbitration_id,
 )
 from service.tracking.types import DriveCommand, Twist2D, WheelSpeeds
-from sim.odrive_can_sim import OdriveSimOptions, SimulatedOdriveRover
+from sim.odrive import OdriveSimOptions, SimulatedOdriveRover
 
 DBC_PATH = Path(__file__).resolve().parent.parent / "config" / "odrive_cansimple.dbc"
 

@@ -21,7 +21,7 @@ import can
 import pytest
 
 from drivers.interfaces import DriverInitError, DriverTimeoutError
-from drivers.odrive_can import (
+from drivers.odrive import (
     WATCHDOG_TIMER_EXPIRED,
     AxisConfig,
     AxisState,
@@ -32,7 +32,7 @@ from drivers.odrive_can import (
 )
 from service.tracking.kinematics import wheel_speeds_from_twist
 from service.tracking.types import DriveCommand, Pose2D, Twist2D, WheelSpeeds
-from sim.odrive_can_sim import (
+from sim.odrive import (
     CONTROL_MODE_VELOCITY,
     ERROR_DRV_FAULT,
     OdriveSimOptions,

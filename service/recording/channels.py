@@ -319,7 +319,7 @@ RAW_TRAFFIC_SCHEMA: Final = _object(
     closed=False,
 )
 RAW_TRAFFIC_SCHEMA["properties"].update({
-    # CAN (drivers.odrive_can): one python-can frame
+    # CAN (drivers.odrive): one python-can frame
     "arbitration_id": _COUNT,
     "dlc": _COUNT,
     "data_hex": _described(_STRING, "payload bytes as lowercase hex"),

@@ -20,7 +20,7 @@ from typing import Any
 
 import pytest
 
-from drivers.odrive_can import AxisConfig, AxisState, OdriveCanLink, OdriveWheels, WheelOdometry
+from drivers.odrive import AxisConfig, AxisState, OdriveCanLink, OdriveWheels, WheelOdometry
 from service.tracking.types import DriveCommand, Pose2D, Twist2D, WheelSpeeds
 
 REPO = Path(__file__).resolve().parents[2]

@@ -55,7 +55,7 @@ from sim.plant import DiffDrivePlant, PlantParams
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_DBC_PATH = Path(__file__).resolve().parent.parent / "config" / "odrive_cansimple.dbc"
+DEFAULT_DBC_PATH = Path(__file__).resolve().parents[2] / "config" / "odrive_cansimple.dbc"
 
 # CANSimple command ids (firmware 0.6), the DBC frame ids of node 0.
 CMD_HEARTBEAT = 0x01
