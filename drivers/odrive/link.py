@@ -1,4 +1,4 @@
-"""ODrive CANSimple (firmware 0.6) over python-can: wheel actuator and wheel odometry.
+"""The CAN link to two ODrive axes: the bus, its receive path, the axes' last word, the counters.
 
 One :class:`OdriveCanLink` owns the bus and the state of the two axes (left and
 right wheel); :class:`OdriveWheels` (an :class:`~drivers.interfaces.Actuator`)
@@ -25,10 +25,10 @@ time looks implausible, so that an NTP step or slew does not shift liveness).
 Odometry and liveness use these frame times, not the time of processing.
 """
 
+
 from __future__ import annotations
 
 import asyncio
-import enum
 import errno
 import logging
 import math
@@ -39,117 +39,29 @@ from pathlib import Path
 from typing import Any
 
 import can
-import cantools
 
-from drivers.interfaces import (
-    Actuator,
-    DriverInitError,
-    DriverOperationError,
-    DriverTimeoutError,
-    Fault,
-    Link,
-    PoseSource,
-    RawTap,
+from drivers.interfaces import DriverInitError, DriverOperationError, Link, RawTap
+from drivers.odrive.codec import CanSimpleCodec, FrameError
+from drivers.odrive.protocol import (
+    AXIS_TO_HOST,
+    CAN_ERR_BUSOFF,
+    CAN_ERR_RESTARTED,
+    CMD_GET_ENCODER_ESTIMATES,
+    CMD_GET_ERROR,
+    CMD_HEARTBEAT,
+    HOST_TO_AXIS,
+    KERNEL_FILTER_INTERFACES,
+    NODE_ID_MAX,
+    AxisState,
+    arbitration_id,
+    describe_error_frame,
+    split_arbitration_id,
 )
-from service.tracking.kinematics import integrate_arc, twist_from_wheel_speeds
-from service.tracking.types import DriveCommand, Pose2D, PoseSample, Twist2D, WheelFeedback, WheelSpeeds
 
 logger = logging.getLogger(__name__)
 
-#: CANSimple command ids (firmware 0.6); equal to the DBC frame ids of node 0.
-CMD_HEARTBEAT = 0x01
-CMD_GET_ERROR = 0x03
-CMD_SET_AXIS_STATE = 0x07
-CMD_GET_ENCODER_ESTIMATES = 0x09
-CMD_SET_CONTROLLER_MODE = 0x0B
-CMD_SET_INPUT_VEL = 0x0D
-CMD_CLEAR_ERRORS = 0x18
-
-NODE_ID_MAX = 0x3F
-CMD_ID_BITS = 5
-CMD_ID_MASK = 0x1F
-
-#: The DBC messages this driver needs, by command id, with the signals it uses.
-REQUIRED_MESSAGES: Mapping[int, tuple[str, tuple[str, ...]]] = {
-    CMD_HEARTBEAT: ("Heartbeat", ("Axis_Error", "Axis_State", "Procedure_Result", "Trajectory_Done_Flag")),
-    CMD_GET_ERROR: ("Get_Error", ("Active_Errors", "Disarm_Reason")),
-    CMD_SET_AXIS_STATE: ("Set_Axis_State", ("Axis_Requested_State",)),
-    CMD_GET_ENCODER_ESTIMATES: ("Get_Encoder_Estimates", ("Pos_Estimate", "Vel_Estimate")),
-    CMD_SET_CONTROLLER_MODE: ("Set_Controller_Mode", ("Control_Mode", "Input_Mode")),
-    CMD_SET_INPUT_VEL: ("Set_Input_Vel", ("Input_Vel", "Input_Torque_FF")),
-    CMD_CLEAR_ERRORS: ("Clear_Errors", ("Identify",)),
-}
-
-#: Frames an axis sends to the host: the ones this driver reads.
-_AXIS_TO_HOST = frozenset({CMD_HEARTBEAT, CMD_GET_ERROR, CMD_GET_ENCODER_ESTIMATES})
-#: Frames a host sends to an axis: seeing one means another host commands our axes.
-_HOST_TO_AXIS = frozenset({CMD_SET_AXIS_STATE, CMD_SET_CONTROLLER_MODE, CMD_SET_INPUT_VEL, CMD_CLEAR_ERRORS})
-
-
-class AxisState(enum.IntEnum):
-    """ODrive ``AxisState`` values this driver uses (the full table is in the DBC)."""
-
-    UNDEFINED = 0
-    IDLE = 1
-    CLOSED_LOOP_CONTROL = 8
-
-
-class ControlMode(enum.IntEnum):
-    VOLTAGE_CONTROL = 0
-    TORQUE_CONTROL = 1
-    VELOCITY_CONTROL = 2
-    POSITION_CONTROL = 3
-
-
-class InputMode(enum.IntEnum):
-    INACTIVE = 0
-    PASSTHROUGH = 1
-    VEL_RAMP = 2
-
-
-#: ``ODrive.Error`` bit set by the velocity watchdog.
-WATCHDOG_TIMER_EXPIRED = 0x0100_0000
-
-#: Wheel sides, in the order the driver sends to them.
-SIDES: tuple[str, str] = ("left", "right")
-
-#: Interfaces whose ``can_filters`` are applied by the kernel, which delivers
-#: error frames whatever the id filters say (SocketCAN's CAN_RAW_ERR_FILTER).
-#: Elsewhere python-can filters in software and would drop error frames, so the
-#: link applies the same filter itself after looking for error frames.
-_KERNEL_FILTER_INTERFACES = frozenset({"socketcan"})
-
-#: A commanded motor speed beyond this is a bug upstream, not a command (turns/s).
-_MAX_COMMAND_TURNS_PER_S = 1.0e4
-
-# SocketCAN error frames (linux/can/error.h): error class bits in the id ...
-_CAN_ERR_CLASSES: tuple[tuple[int, str], ...] = (
-    (0x001, "tx-timeout"),
-    (0x002, "lost-arbitration"),
-    (0x004, "controller"),
-    (0x008, "protocol-violation"),
-    (0x010, "transceiver"),
-    (0x020, "no-ack"),
-    (0x040, "bus-off"),
-    (0x080, "bus-error"),
-    (0x100, "controller-restarted"),
-    (0x200, "error-counters"),
-)
-CAN_ERR_CRTL = 0x004
-CAN_ERR_BUSOFF = 0x040
-CAN_ERR_RESTARTED = 0x100
-# ... and the controller status in data[1].
-_CAN_ERR_CRTL_BITS: tuple[tuple[int, str], ...] = (
-    (0x01, "rx-overflow"),
-    (0x02, "tx-overflow"),
-    (0x04, "rx-warning"),
-    (0x08, "tx-warning"),
-    (0x10, "rx-passive"),
-    (0x20, "tx-passive"),
-    (0x40, "back-to-error-active"),
-)
-
-_COUNTER_NAMES: tuple[str, ...] = (
+#: The link's counters (``counters()``), in the order they are logged.
+COUNTER_NAMES: tuple[str, ...] = (
     "rx",
     "tx",
     "tx_full",
@@ -173,124 +85,6 @@ _COUNTER_NAMES: tuple[str, ...] = (
     "odometry_jumps",
     "odometry_rebaselines",
 )
-
-
-def arbitration_id(node_id: int, cmd_id: int) -> int:
-    """The CANSimple 11-bit id ``node_id << 5 | cmd_id``."""
-    if not 0 <= node_id <= NODE_ID_MAX:
-        raise ValueError(f"CANSimple node id must be 0..{NODE_ID_MAX}, got {node_id}")
-    if not 0 <= cmd_id <= CMD_ID_MASK:
-        raise ValueError(f"CANSimple command id must be 0..{CMD_ID_MASK}, got {cmd_id}")
-    return (node_id << CMD_ID_BITS) | cmd_id
-
-
-def split_arbitration_id(arb_id: int) -> tuple[int, int]:
-    """``(node_id, cmd_id)`` of an 11-bit CANSimple id."""
-    return (arb_id >> CMD_ID_BITS) & NODE_ID_MAX, arb_id & CMD_ID_MASK
-
-
-def describe_error_frame(msg: can.Message) -> tuple[list[str], dict[str, Any]]:
-    """The SocketCAN error classes of an error frame, and its details."""
-    classes = [name for bit, name in _CAN_ERR_CLASSES if msg.arbitration_id & bit]
-    details: dict[str, Any] = {"classes": classes}
-    data = bytes(msg.data)
-    if msg.arbitration_id & CAN_ERR_CRTL and len(data) > 1:
-        details["controller"] = [name for bit, name in _CAN_ERR_CRTL_BITS if data[1] & bit]
-    if len(data) >= 8:
-        details["tx_error_count"] = data[6]
-        details["rx_error_count"] = data[7]
-    return classes, details
-
-
-class FrameError(ValueError):
-    """A frame whose id is one of ours but whose payload is not what the DBC says."""
-
-
-class CanSimpleCodec:
-    """The project's DBC, made node-aware: CANSimple frames in and out through cantools."""
-
-    def __init__(self, db: Any, source: str = "<dbc>") -> None:
-        self._source = source
-        self._by_cmd: dict[int, Any] = {}
-        for cmd_id, (name, signal_names) in REQUIRED_MESSAGES.items():
-            try:
-                message = db.get_message_by_name(name)
-            except KeyError:
-                raise DriverInitError(f"{source}: DBC has no message {name!r} (CANSimple 0x{cmd_id:02X})") from None
-            if message.frame_id != cmd_id:
-                raise DriverInitError(
-                    f"{source}: DBC message {name!r} has frame id 0x{message.frame_id:X}, "
-                    f"expected 0x{cmd_id:02X} (the id of node 0)"
-                )
-            present = {signal.name for signal in message.signals}
-            missing = [s for s in signal_names if s not in present]
-            if missing:
-                raise DriverInitError(f"{source}: DBC message {name!r} lacks signals {missing}")
-            self._by_cmd[cmd_id] = message
-
-    @classmethod
-    def load(cls, path: Path) -> CanSimpleCodec:
-        """Load and check the DBC; raise :class:`DriverInitError` naming the file."""
-        try:
-            db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
-        except FileNotFoundError:
-            raise DriverInitError(f"ODrive DBC file not found: {path}") from None
-        except Exception as exc:  # cantools raises several parse error types
-            raise DriverInitError(f"ODrive DBC file {path} cannot be parsed: {exc}") from exc
-        return cls(db, source=str(path))
-
-    def message(self, cmd_id: int) -> Any:
-        return self._by_cmd[cmd_id]
-
-    def name(self, cmd_id: int) -> str | None:
-        message = self._by_cmd.get(cmd_id)
-        return None if message is None else str(message.name)
-
-    def encode(self, node_id: int, cmd_id: int, signals: Mapping[str, float]) -> can.Message:
-        message = self._by_cmd[cmd_id]
-        data = message.encode(dict(signals), scaling=True, strict=True)
-        return can.Message(
-            arbitration_id=arbitration_id(node_id, cmd_id),
-            data=data,
-            is_extended_id=False,
-        )
-
-    def remote_request(self, node_id: int, cmd_id: int) -> can.Message:
-        """An RTR frame asking the axis for a ``Get_*`` message."""
-        message = self._by_cmd[cmd_id]
-        return can.Message(
-            arbitration_id=arbitration_id(node_id, cmd_id),
-            is_extended_id=False,
-            is_remote_frame=True,
-            dlc=message.length,
-        )
-
-    def decode(self, cmd_id: int, data: bytes) -> dict[str, float]:
-        """Decode a payload of ``cmd_id``; raise :class:`FrameError` for a wrong length."""
-        message = self._by_cmd[cmd_id]
-        if len(data) != message.length:
-            raise FrameError(f"{message.name}: {len(data)} data bytes, the DBC says {message.length}")
-        try:
-            decoded = message.decode(data, decode_choices=False, scaling=True)
-        except Exception as exc:  # cantools DecodeError and struct errors
-            raise FrameError(f"{message.name}: cannot decode {data.hex()}: {exc}") from exc
-        return {str(k): float(v) for k, v in decoded.items()}
-
-    def bit_names(self, cmd_id: int, signal_name: str, bits: int) -> list[str]:
-        """Names (from the DBC value table) of the bits set in a bit-field signal."""
-        signal = self._by_cmd[cmd_id].get_signal_by_name(signal_name)
-        choices = signal.choices or {}
-        names: list[str] = []
-        for bit in range(32):
-            if bits & (1 << bit):
-                name = choices.get(1 << bit)
-                names.append(str(name) if name is not None else f"bit{bit}")
-        return names
-
-    def choice_name(self, cmd_id: int, signal_name: str, value: int) -> str:
-        signal = self._by_cmd[cmd_id].get_signal_by_name(signal_name)
-        name = (signal.choices or {}).get(value)
-        return str(name) if name is not None else str(value)
 
 
 @dataclass(frozen=True, slots=True)
@@ -368,7 +162,7 @@ class _AxisRecord:
 EstimateListener = Callable[[str, float, float, float], None]
 
 
-class _RateLimitedLog:
+class RateLimitedLog:
     """Logs a kind of event at most once per interval, saying how many were suppressed."""
 
     def __init__(self, interval_s: float = 5.0) -> None:
@@ -459,10 +253,10 @@ class OdriveCanLink(Link):
         self._notifier: can.Notifier | None = None
         self._notifier_threaded = False
         self._reader: can.AsyncBufferedReader | None = None
-        self._counters: dict[str, int] = dict.fromkeys(_COUNTER_NAMES, 0)
+        self._counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
         self._estimate_listeners: list[EstimateListener] = []
         self._waiters: list[asyncio.Future[None]] = []
-        self._log = _RateLimitedLog()
+        self._log = RateLimitedLog()
         self._clock_offset_s = 0.0
         self._clock_measured_monotonic_s = -math.inf
         self._opened_monotonic_s: float | None = None
@@ -481,7 +275,7 @@ class OdriveCanLink(Link):
         return [
             {"can_id": arbitration_id(node_id, cmd_id), "can_mask": 0x7FF, "extended": False}
             for node_id in sorted(self._by_node)
-            for cmd_id in sorted(_AXIS_TO_HOST | _HOST_TO_AXIS)
+            for cmd_id in sorted(AXIS_TO_HOST | HOST_TO_AXIS)
         ]
 
     @property
@@ -498,7 +292,7 @@ class OdriveCanLink(Link):
         kwargs: dict[str, Any] = {"interface": self.interface, "channel": self.channel}
         if self.bitrate is not None:
             kwargs["bitrate"] = self.bitrate
-        if self.interface in _KERNEL_FILTER_INTERFACES:
+        if self.interface in KERNEL_FILTER_INTERFACES:
             kwargs["can_filters"] = self.can_filters
         return can.Bus(**kwargs)
 
@@ -772,7 +566,7 @@ class OdriveCanLink(Link):
             self._tap_rx(msg, t)
             return
         codec = self.codec
-        if cmd_id in _HOST_TO_AXIS:
+        if cmd_id in HOST_TO_AXIS:
             self._counters["foreign_commands"] += 1
             self._log.log(
                 f"foreign-{node_id}",
@@ -784,7 +578,7 @@ class OdriveCanLink(Link):
             )
             self._tap_rx(msg, t)
             return
-        if cmd_id not in _AXIS_TO_HOST:
+        if cmd_id not in AXIS_TO_HOST:
             self._counters["unknown_id"] += 1
             self._tap_rx(msg, t)
             return
@@ -916,369 +710,3 @@ def _has_fileno(bus: can.BusABC) -> bool:
     except NotImplementedError:
         return False
 
-
-class OdriveWheels(Actuator):
-    """The two wheel axes as the rover's actuator.
-
-    ``arm_timeout_s`` bounds :meth:`arm` (errors cleared, then closed-loop
-    control confirmed by the heartbeats of both axes).
-    """
-
-    name = "odrive_wheels"
-
-    def __init__(self, link: OdriveCanLink, *, arm_timeout_s: float = 2.0,
-                 disarm_confirm_timeout_s: float = 0.5) -> None:
-        if not arm_timeout_s > 0.0:
-            raise ValueError(f"arm_timeout_s must be > 0, got {arm_timeout_s!r}")
-        self._link = link
-        self._arm_timeout_s = arm_timeout_s
-        self._disarm_confirm_timeout_s = disarm_confirm_timeout_s
-        self._armed = False
-        #: Heartbeat counts at arming: later heartbeats must still say closed loop.
-        self._armed_counts: dict[str, int] = {}
-        self._log = _RateLimitedLog()
-
-    @property
-    def armed(self) -> bool:
-        return self._armed
-
-    def _label(self, side: str) -> str:
-        return f"ODrive node {self._link.axis(side).node_id} ({side})"
-
-    async def wait_available(self) -> None:
-        link = self._link
-        await link.wait_for(lambda: all(link.axis_alive(side) for side in SIDES), None)
-        if not all(link.axis_alive(side) for side in SIDES):
-            raise DriverOperationError(f"{link.name}: link closed while waiting for the axes")
-        logger.info("both ODrive axes heard: %s", ", ".join(self._describe(side) for side in SIDES))
-
-    def _describe(self, side: str) -> str:
-        axis = self._link.axis(side)
-        return (f"{self._label(side)} {self._link.state_name(axis.axis_state)}"
-                f" error 0x{axis.axis_error:08X}")
-
-    def _zero_velocity(self) -> None:
-        for side in SIDES:
-            self._link.send_to_axis(side, CMD_SET_INPUT_VEL, {"Input_Vel": 0.0, "Input_Torque_FF": 0.0})
-
-    def _request_state(self, side: str, state: AxisState) -> None:
-        self._link.send_to_axis(side, CMD_SET_AXIS_STATE, {"Axis_Requested_State": int(state)})
-
-    def _request_closed_loop(self, side: str) -> None:
-        link = self._link
-        link.send_to_axis(side, CMD_SET_CONTROLLER_MODE, {
-            "Control_Mode": int(ControlMode.VELOCITY_CONTROL),
-            "Input_Mode": int(InputMode.PASSTHROUGH),
-        })
-        link.send_to_axis(side, CMD_SET_INPUT_VEL, {"Input_Vel": 0.0, "Input_Torque_FF": 0.0})
-        self._request_state(side, AxisState.CLOSED_LOOP_CONTROL)
-
-    def _idle_best_effort(self) -> None:
-        self._zero_velocity()
-        for side in SIDES:
-            self._request_state(side, AxisState.IDLE)
-
-    async def arm(self) -> None:
-        link = self._link
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + self._arm_timeout_s
-        self._armed = False
-
-        def remaining() -> float:
-            return max(0.0, deadline - loop.time())
-
-        if not await link.wait_for(lambda: all(link.axis_alive(s) for s in SIDES), remaining()):
-            silent = [self._label(s) for s in SIDES if not link.axis_alive(s)]
-            raise DriverTimeoutError(f"arm: no heartbeat from {', '.join(silent)} within {self._arm_timeout_s:.2f} s")
-
-        errored = [s for s in SIDES if link.axis(s).axis_error]
-        if errored:
-            counts = {s: link.axis(s).heartbeat_count for s in errored}
-            for side in errored:
-                axis = link.axis(side)
-                logger.info("arm: clearing error 0x%08X (%s) on %s", axis.axis_error,
-                            link.describe_errors(axis.axis_error), self._label(side))
-                link.send_to_axis(side, CMD_CLEAR_ERRORS, {"Identify": 0})
-
-            def cleared() -> bool:
-                return all(link.axis(s).heartbeat_count > counts[s] and not link.axis(s).axis_error for s in errored)
-
-            def decided() -> bool:
-                # One heartbeat may have left the axis before the clear did; the second one tells.
-                return cleared() or any(
-                    link.axis(s).heartbeat_count >= counts[s] + 2 and link.axis(s).axis_error for s in errored)
-
-            await link.wait_for(decided, remaining())
-            if not cleared():
-                for side in errored:
-                    axis = link.axis(side)
-                    if axis.axis_error:
-                        raise DriverOperationError(
-                            f"arm: {self._label(side)} still reports axis error 0x{axis.axis_error:08X} "
-                            f"({link.describe_errors(axis.axis_error)}) after Clear_Errors"
-                        )
-                raise DriverTimeoutError(
-                    f"arm: no heartbeat after Clear_Errors from {', '.join(self._label(s) for s in errored)}"
-                )
-
-        counts = {s: link.axis(s).heartbeat_count for s in SIDES}
-        for side in SIDES:
-            self._request_closed_loop(side)
-        last_request = loop.time()
-
-        def confirmed(side: str) -> bool:
-            axis = link.axis(side)
-            return axis.heartbeat_count > counts[side] and axis.axis_state == AxisState.CLOSED_LOOP_CONTROL
-
-        def settled() -> bool:
-            return all(confirmed(s) for s in SIDES) or any(
-                link.axis(s).heartbeat_count > counts[s] and link.axis(s).axis_error for s in SIDES)
-
-        while True:
-            for side in SIDES:
-                axis = link.axis(side)
-                if axis.heartbeat_count > counts[side] and axis.axis_error:
-                    self._idle_best_effort()
-                    raise DriverOperationError(
-                        f"arm: {self._label(side)} reports axis error 0x{axis.axis_error:08X} "
-                        f"({link.describe_errors(axis.axis_error)}) instead of entering CLOSED_LOOP_CONTROL"
-                    )
-            if all(confirmed(s) for s in SIDES):
-                break
-            if remaining() <= 0.0 or not link.is_open:
-                self._idle_best_effort()
-                pending = [s for s in SIDES if not confirmed(s)]
-                detail = "; ".join(f"{self._label(s)} last said {self._link.state_name(link.axis(s).axis_state)}"
-                                   for s in pending)
-                raise DriverTimeoutError(
-                    f"arm: CLOSED_LOOP_CONTROL not confirmed within {self._arm_timeout_s:.2f} s: {detail}"
-                )
-            await link.wait_for(settled, min(0.1, remaining()))
-            # Keep the axes' watchdog fed while waiting, and repeat a request that may have been lost.
-            self._zero_velocity()
-            if loop.time() - last_request > 0.5:
-                for side in SIDES:
-                    if not confirmed(side):
-                        self._request_closed_loop(side)
-                last_request = loop.time()
-
-        self._armed_counts = {s: link.axis(s).heartbeat_count for s in SIDES}
-        self._armed = True
-        logger.info("armed: %s", ", ".join(self._describe(side) for side in SIDES))
-
-    def send(self, command: DriveCommand) -> None:
-        link = self._link
-        if not self._armed:
-            link.count_event("commands_while_disarmed")
-            return
-        wheels = command.wheels
-        left = link.motor_turns_per_s("left", wheels.left_radps)
-        right = link.motor_turns_per_s("right", wheels.right_radps)
-        if not all(math.isfinite(v) and abs(v) <= _MAX_COMMAND_TURNS_PER_S for v in (left, right)):
-            link.count_event("nonfinite_commands")
-            self._log.log("nonfinite", logging.ERROR,
-                          "wheel command ignored: left %r rad/s, right %r rad/s", wheels.left_radps,
-                          wheels.right_radps)
-            return
-        link.send_to_axis("left", CMD_SET_INPUT_VEL, {"Input_Vel": left, "Input_Torque_FF": 0.0})
-        link.send_to_axis("right", CMD_SET_INPUT_VEL, {"Input_Vel": right, "Input_Torque_FF": 0.0})
-
-    async def disarm(self) -> None:
-        link = self._link
-        self._armed = False
-        try:
-            self._idle_best_effort()
-            alive = [s for s in SIDES if link.axis_alive(s)]
-            if not alive or not link.is_open:
-                return
-            ok = await link.wait_for(
-                lambda: all(link.axis(s).axis_state == AxisState.IDLE for s in alive),
-                self._disarm_confirm_timeout_s,
-            )
-            if ok:
-                logger.info("disarmed: %s", ", ".join(self._describe(side) for side in SIDES))
-            else:
-                logger.warning("disarm: IDLE not confirmed within %.2f s: %s", self._disarm_confirm_timeout_s,
-                               ", ".join(self._describe(side) for side in SIDES))
-        except Exception:
-            logger.exception("disarm failed (best effort)")
-
-    def feedback(self) -> WheelFeedback | None:
-        left, right = self._link.axes()
-        if (left.wheel_vel_radps is None or right.wheel_vel_radps is None
-                or left.estimate_monotonic_s is None or right.estimate_monotonic_s is None):
-            return None
-        return WheelFeedback(
-            speeds=WheelSpeeds(left_radps=left.wheel_vel_radps, right_radps=right.wheel_vel_radps),
-            left_pos_rad=left.wheel_pos_rad,
-            right_pos_rad=right.wheel_pos_rad,
-            measured_monotonic_s=max(left.estimate_monotonic_s, right.estimate_monotonic_s),
-        )
-
-    def fault(self) -> Fault | None:
-        link = self._link
-        now = time.monotonic()
-        if link.receive_failed is not None:
-            return Fault(f"CAN {link.channel}: receiving stopped: {link.receive_failed}")
-        if link.bus_off:
-            return Fault(f"CAN {link.channel}: controller is bus-off")
-        opened = link.opened_monotonic_s
-        for side in SIDES:
-            axis = link.axis(side)
-            if axis.heartbeat_monotonic_s is None:
-                if opened is not None and now - opened > link.heartbeat_timeout_s:
-                    return Fault(f"{self._label(side)}: no heartbeat heard since the link opened")
-                continue
-            age = now - axis.heartbeat_monotonic_s
-            if age > link.heartbeat_timeout_s:
-                return Fault(f"{self._label(side)}: no heartbeat for {age:.2f} s "
-                             f"(timeout {link.heartbeat_timeout_s:.2f} s)")
-        for side in SIDES:
-            axis = link.axis(side)
-            if axis.axis_error:
-                text = (f"{self._label(side)} reports axis error 0x{axis.axis_error:08X} "
-                        f"({link.describe_errors(axis.axis_error)}), state {link.state_name(axis.axis_state)}")
-                if axis.disarm_reason:
-                    text += f", disarm reason 0x{axis.disarm_reason:08X} ({link.describe_errors(axis.disarm_reason)})"
-                return Fault(text)
-        if self._armed:
-            for side in SIDES:
-                axis = link.axis(side)
-                if (axis.heartbeat_count > self._armed_counts.get(side, 0)
-                        and axis.axis_state != AxisState.CLOSED_LOOP_CONTROL):
-                    return Fault(f"{self._label(side)} left closed-loop control on its own: "
-                                 f"now {link.state_name(axis.axis_state)}")
-        return None
-
-
-@dataclass(slots=True)
-class _WheelTrack:
-    pos_rad: float | None = None
-    vel_radps: float = 0.0
-    t_s: float = 0.0
-    used_pos_rad: float = 0.0
-    fresh: bool = False
-    reject_streak: int = 0
-
-
-class WheelOdometry(PoseSource):
-    """Pose from the encoder estimates of both wheels.
-
-    Each time both wheels have a new estimate, the position deltas give the
-    distance and heading change by the inverse of (25)-(26) in NED (a faster
-    left wheel turns the rover with positive ``w``, to its right), and the pose
-    moves by exact arc integration. The sample is stamped with the newer
-    frame's receive time; the twist comes from the velocity estimates.
-
-    A position step larger than ``max_wheel_speed_radps`` allows in the time
-    between two frames (plus ``jump_tolerance_rad``) is counted and ignored;
-    after ``rebaseline_after`` such steps in a row (an encoder that really
-    restarted from another count, e.g. a rebooted axis) the new position is
-    taken as the new reference without moving the pose. The time between two
-    frames is taken as at least ``min_jump_interval_s``: adapters that deliver
-    frames in batches (USB, serial) stamp them closer together than they were
-    measured.
-
-    After a gap of more than ``max_estimate_gap_s`` without estimates from a
-    wheel, its next estimate is also taken as a new reference: what the wheel
-    did in the gap is unknown, and a gap is what a rebooting axis looks like
-    (its position count restarts at 0). A gap that long is a heartbeat fault
-    already, so the daemon has stopped tracking by then.
-    """
-
-    name = "wheel_odometry"
-
-    def __init__(
-        self,
-        link: OdriveCanLink,
-        *,
-        wheel_radius_m: float,
-        track_width_m: float,
-        initial_pose: Pose2D,
-        max_wheel_speed_radps: float = 100.0,
-        jump_tolerance_rad: float = 0.05,
-        min_jump_interval_s: float = 0.05,
-        max_estimate_gap_s: float = 0.5,
-        rebaseline_after: int = 3,
-    ) -> None:
-        for label, value in (("wheel_radius_m", wheel_radius_m), ("track_width_m", track_width_m),
-                             ("max_wheel_speed_radps", max_wheel_speed_radps)):
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"WheelOdometry.{label} must be > 0, got {value!r}")
-        self._link = link
-        self._R_m = wheel_radius_m
-        self._D_w_m = track_width_m
-        self._initial_pose = initial_pose
-        self._max_wheel_speed_radps = max_wheel_speed_radps
-        self._jump_tolerance_rad = jump_tolerance_rad
-        self._min_jump_interval_s = min_jump_interval_s
-        self._max_estimate_gap_s = max_estimate_gap_s
-        self._rebaseline_after = rebaseline_after
-        self._tracks: dict[str, _WheelTrack] = {side: _WheelTrack() for side in SIDES}
-        self._pose: Pose2D | None = None
-        self._sample: PoseSample | None = None
-        self._log = _RateLimitedLog()
-        link.add_estimate_listener(self._on_estimate)
-
-    def latest(self) -> PoseSample | None:
-        return self._sample
-
-    def _on_estimate(self, side: str, pos_rad: float, vel_radps: float, t_s: float) -> None:
-        track = self._tracks[side]
-        if not (math.isfinite(pos_rad) and math.isfinite(vel_radps)):
-            self._link.count_event("nonfinite")
-            return
-        if track.pos_rad is not None and t_s - track.t_s > self._max_estimate_gap_s:
-            self._link.count_event("odometry_rebaselines")
-            logger.warning("odometry: no %s wheel estimate for %.2f s; its position %.3f rad is the new reference "
-                           "(the pose does not move by the %.3f rad change)", side, t_s - track.t_s, pos_rad,
-                           pos_rad - track.pos_rad)
-            track.used_pos_rad += pos_rad - track.pos_rad
-        elif track.pos_rad is not None:
-            dt_s = max(self._min_jump_interval_s, t_s - track.t_s)
-            allowed_rad = 1.5 * self._max_wheel_speed_radps * dt_s + self._jump_tolerance_rad
-            step_rad = pos_rad - track.pos_rad
-            if abs(step_rad) > allowed_rad:
-                track.reject_streak += 1
-                self._link.count_event("odometry_jumps")
-                if track.reject_streak < self._rebaseline_after:
-                    self._log.log(f"jump-{side}", logging.WARNING,
-                                  "odometry: %s wheel jumped %.3f rad in %.4f s (at most %.3f possible); ignored",
-                                  side, step_rad, dt_s, allowed_rad)
-                    return
-                self._link.count_event("odometry_rebaselines")
-                logger.warning("odometry: %s wheel position moved %.3f rad for %d frames in a row; "
-                               "taking it as the new reference (the pose does not move by it)",
-                               side, step_rad, track.reject_streak)
-                track.used_pos_rad += step_rad
-        track.reject_streak = 0
-        track.pos_rad = pos_rad
-        track.vel_radps = vel_radps
-        track.t_s = t_s
-        track.fresh = True
-        if all(self._tracks[s].fresh for s in SIDES):
-            self._integrate()
-
-    def _integrate(self) -> None:
-        left, right = self._tracks["left"], self._tracks["right"]
-        assert left.pos_rad is not None and right.pos_rad is not None
-        if self._pose is None:
-            self._pose = self._initial_pose
-        else:
-            ds_left_m = self._R_m * (left.pos_rad - left.used_pos_rad)
-            ds_right_m = self._R_m * (right.pos_rad - right.used_pos_rad)
-            distance_m = 0.5 * (ds_left_m + ds_right_m)
-            # NED: a left wheel running ahead turns the rover clockwise (positive theta).
-            dtheta_rad = (ds_left_m - ds_right_m) / self._D_w_m
-            # The arc depends only on distance and heading change: integrate over a unit "time".
-            self._pose = integrate_arc(self._pose, distance_m, dtheta_rad, 1.0)
-        left.used_pos_rad = left.pos_rad
-        right.used_pos_rad = right.pos_rad
-        left.fresh = right.fresh = False
-        twist: Twist2D = twist_from_wheel_speeds(WheelSpeeds(left.vel_radps, right.vel_radps), self._R_m, self._D_w_m)
-        self._sample = PoseSample(
-            pose=self._pose,
-            twist=twist,
-            measured_monotonic_s=max(left.t_s, right.t_s),
-            source=self.name,
-        )
