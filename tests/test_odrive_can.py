@@ -235,12 +235,12 @@ def test_a_faster_left_wheel_turns_the_rover_to_its_right() -> None:
 
 def test_latest_is_none_until_both_wheels_have_reported() -> None:
     async def scenario() -> None:
-        async with rig(before_start=lambda rover: rover.inject_silent("right")) as r:
+        async with rig(before_start=lambda rover: rover.faults.inject_silent("right")) as r:
             await wait_until(lambda: r.link.counters()["encoder_estimates"] >= 10, "left estimates")
             assert r.link.axis("left").wheel_pos_rad is not None
             assert r.odometry.latest() is None
             assert r.wheels.feedback() is None
-            r.rover.inject_silent("right", silent=False)
+            r.rover.faults.inject_silent("right", silent=False)
             await wait_until(lambda: r.odometry.latest() is not None, "pose once both wheels report")
 
     run(scenario())
@@ -252,7 +252,7 @@ def test_a_silent_node_is_a_heartbeat_fault_naming_it() -> None:
             await armed(r)
             await drive(r.wheels, 2.0, 2.0, 0.2)
             assert r.wheels.fault() is None
-            r.rover.inject_silent("right")
+            r.rover.faults.inject_silent("right")
             command = DriveCommand(Twist2D(0.0, 0.0), WheelSpeeds(2.0, 2.0))
             deadline = time.monotonic() + GUARD_S
             while r.wheels.fault() is None and time.monotonic() < deadline:
@@ -270,7 +270,7 @@ def test_a_silent_node_is_a_heartbeat_fault_naming_it() -> None:
 
 def test_arm_times_out_naming_a_node_that_is_not_heard() -> None:
     async def scenario() -> None:
-        async with rig(before_start=lambda rover: rover.inject_silent("left")) as r:
+        async with rig(before_start=lambda rover: rover.faults.inject_silent("left")) as r:
             r.wheels = OdriveWheels(r.link, arm_timeout_s=0.5)
             with pytest.raises(DriverTimeoutError, match=r"node 2 \(left\)"):
                 await r.wheels.arm()
@@ -283,7 +283,7 @@ def test_an_axis_fault_is_reported_with_node_and_error_bits_then_rearm_clears_it
     async def scenario() -> None:
         async with rig() as r:
             await armed(r)
-            r.rover.inject_axis_fault("left", ERROR_DRV_FAULT)
+            r.rover.faults.inject_axis_fault("left", ERROR_DRV_FAULT)
             await wait_until(lambda: r.wheels.fault() is not None, "axis fault reported")
             fault = r.wheels.fault()
             assert fault is not None
@@ -305,7 +305,7 @@ def test_arm_refuses_an_axis_whose_error_does_not_clear() -> None:
     async def scenario() -> None:
         async with rig() as r:
             await asyncio.wait_for(r.wheels.wait_available(), GUARD_S)
-            r.rover.inject_axis_fault("right", ERROR_DRV_FAULT, persistent=True)
+            r.rover.faults.inject_axis_fault("right", ERROR_DRV_FAULT, persistent=True)
             await wait_until(lambda: r.link.axis("right").axis_error != 0, "error seen")
             with pytest.raises(DriverOperationError, match=r"node 7 \(right\).*0x00000020.*DRV_FAULT"):
                 await r.wheels.arm()
@@ -338,7 +338,7 @@ def test_an_axis_that_leaves_closed_loop_without_error_is_a_fault() -> None:
     async def scenario() -> None:
         async with rig() as r:
             await armed(r)
-            r.rover.inject_idle("right")
+            r.rover.faults.inject_idle("right")
             deadline = time.monotonic() + GUARD_S
             while r.wheels.fault() is None and time.monotonic() < deadline:
                 r.wheels.send(DriveCommand(Twist2D(0.0, 0.0), WheelSpeeds(1.0, 1.0)))
@@ -357,7 +357,7 @@ def test_bad_frames_are_counted_and_ignored_while_frames_keep_flowing() -> None:
             await armed(r)
             w = wheel_speeds_from_twist(0.4, 0.0, WHEEL_RADIUS_M, TRACK_WIDTH_M)
             await drive(r.wheels, w.left_radps, w.right_radps, 0.2)
-            sent = r.rover.inject_bad_frames(5)
+            sent = r.rover.faults.inject_bad_frames(5)
             assert sent == {"wrong_dlc": 5, "nan": 5, "unknown_cmd": 5, "rogue_node": 5, "error_frame": 5}
             estimates_before = r.link.counters()["encoder_estimates"]
             await drive(r.wheels, w.left_radps, w.right_radps, 0.3)
@@ -496,7 +496,7 @@ def test_tap_records_rx_and_tx_as_json() -> None:
         async with rig() as r:
             await armed(r)
             await drive(r.wheels, 1.0, 1.0, 0.1)
-            r.rover.inject_bad_frames(1)
+            r.rover.faults.inject_bad_frames(1)
             await asyncio.sleep(0.1)
         topics = {topic for topic, _ in r.taps}
         assert topics == {"/can/rx", "/can/tx"}
@@ -613,7 +613,7 @@ def test_a_rebooted_axis_is_a_fault_and_odometry_takes_its_new_count_without_jum
         async with rig(heartbeat_timeout_s=1.0) as r:
             await armed(r)
             await drive(r.wheels, 3.0, 3.0, 0.3)
-            r.rover.inject_reboot("left", boot_s=0.6)
+            r.rover.faults.inject_reboot("left", boot_s=0.6)
             deadline = time.monotonic() + GUARD_S
             while (r.link.counters()["odometry_rebaselines"] == 0 or r.wheels.fault() is None) \
                     and time.monotonic() < deadline:
