@@ -43,7 +43,7 @@ from drivers.interfaces import (
     Fault,
     PoseSource,
 )
-from drivers.mavlink_link import MavlinkLink, MavMessage, command_name, result_name
+from drivers.mavlink.link import MavlinkLink, MavMessage, command_name, result_name
 from service.tracking.types import DriveCommand, Pose2D, PoseSample, Twist2D, wrap_angle_rad
 
 log = logging.getLogger(__name__)
