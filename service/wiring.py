@@ -19,7 +19,7 @@ from service.tracking.paths import Reference, WaypointPath
 from service.tracking.types import Pose2D
 
 if TYPE_CHECKING:  # the MAVLink driver is imported only when a MAVLink kind is chosen
-    from drivers.mavlink.link import MavlinkLink
+    from drivers.mavlink import MavlinkLink
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +47,7 @@ def _odrive_link(config: DaemonConfig, base_dir: Path, tap: RawTap | None) -> Li
 
 
 def _mavlink_link(config: DaemonConfig, tap: RawTap | None) -> Link:
-    from drivers.mavlink.link import MavlinkLink
+    from drivers.mavlink import MavlinkLink
 
     mav = config.mavlink
     return MavlinkLink(endpoint=mav.endpoint, source_system=mav.source_system,
@@ -68,7 +68,7 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
 
     mavlink_link: MavlinkLink | None = None
     if needs_mavlink:
-        from drivers.mavlink.link import MavlinkLink
+        from drivers.mavlink import MavlinkLink
 
         link = links["mavlink"]
         assert isinstance(link, MavlinkLink)

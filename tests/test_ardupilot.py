@@ -27,7 +27,7 @@ from drivers.ardupilot import (
     waypoints_to_local,
 )
 from drivers.interfaces import DriverOperationError
-from drivers.mavlink.link import MavlinkLink
+from drivers.mavlink import MavlinkLink
 from service.tracking.types import DriveCommand, Pose2D, Twist2D, WheelSpeeds
 from sim.mavlink_vehicle import SimulatedRover, VehicleSimOptions
 

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from drivers.interfaces import DriverInitError, DriverTimeoutError
-from drivers.mavlink.link import MavlinkFramer, MavlinkLink, parse_endpoint
+from drivers.mavlink import MavlinkFramer, MavlinkLink, parse_endpoint
 
 VEHICLE = (1, 1)
 US = (1, 191)

@@ -329,7 +329,7 @@ RAW_TRAFFIC_SCHEMA["properties"].update({
     "node_id": _described(_COUNT, "ODrive node id (arbitration_id >> 5)"),
     "name": _described(_STRING, "the DBC message name, when decoded"),
     "signals": {"type": "object", "description": "the decoded DBC signals"},
-    # MAVLink (drivers.mavlink.link): one pymavlink message
+    # MAVLink (drivers.mavlink): one pymavlink message
     "msg_type": _described(_STRING, "MAVLink message name, e.g. HEARTBEAT"),
     "msg_id": _COUNT,
     "sysid": _COUNT,
