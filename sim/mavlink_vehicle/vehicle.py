@@ -36,42 +36,39 @@ rules come from Rover's and GCS_MAVLink's sources):
   mode, arming, streams and EKF reset; the new EKF origin is where the rover is),
   a pilot switching to HOLD or MANUAL or disarming, the pose streams stopping,
   and dropping the next N incoming messages of a type.
-
-Endpoints: ``udpin:HOST:PORT`` (listen, answer the last sender),
-``udpout:HOST:PORT``, ``tcpin:HOST:PORT`` (a server, like SITL's 5760; ``tcp:``
-means the same here). Run it on its own with ``neurotrack sim --mavlink ENDPOINT``.
 """
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import contextlib
 import logging
 import math
-import re
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from types import TracebackType
 from typing import Any, Self
 
-import yaml
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from service.tracking.kinematics import wheel_speeds_from_twist
 from service.tracking.types import Pose2D, wrap_angle_rad
-from sim.plant import DiffDrivePlant, PlantParams
+from sim.mavlink_vehicle.endpoint import VehicleEndpoint
+from sim.mavlink_vehicle.options import (
+    MODE_AUTO,
+    MODE_GUIDED,
+    MODE_HOLD,
+    MODE_MANUAL,
+    MODE_NAMES,
+    MODES_NEEDING_POSITION,
+    VehicleSimOptions,
+    ne_between_e7,
+    offset_location_e7,
+)
+from sim.plant import DiffDrivePlant
 
 log = logging.getLogger(__name__)
-
-MODE_MANUAL = 0
-MODE_HOLD = 4
-MODE_AUTO = 10
-MODE_GUIDED = 15
-_MODES = {0: "MANUAL", 4: "HOLD", 10: "AUTO", 15: "GUIDED"}
-_MODES_NEEDING_POSITION = {MODE_AUTO, MODE_GUIDED}
 
 # Rover's own masks (Rover/defines.h): x/y only, and a group counts as ignored if any bit is set.
 _POS_IGNORE = 0b11
@@ -103,258 +100,10 @@ _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSO
             | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
 
 #: ArduPilot's flat-earth scaling (Location::offset): metres per 1e-7 degree of latitude.
-_LOCATION_SCALING_FACTOR_M = 0.011131884502145034
 _UPLOAD_REREQUEST_S = 1.0
 _UPLOAD_TIMEOUT_S = 8.0
 _STATUSTEXT_LEN = 50
 
-
-def offset_location_e7(lat_e7: int, lon_e7: int, north_m: float, east_m: float) -> tuple[int, int]:
-    """The point ``north_m``/``east_m`` from ``lat_e7``/``lon_e7`` (ArduPilot's Location::offset)."""
-    dlat_e7 = north_m / _LOCATION_SCALING_FACTOR_M
-    mid_lat_rad = math.radians((lat_e7 + 0.5 * dlat_e7) * 1e-7)
-    dlon_e7 = east_m / _LOCATION_SCALING_FACTOR_M / max(math.cos(mid_lat_rad), 0.01)
-    return round(lat_e7 + dlat_e7), round(lon_e7 + dlon_e7)
-
-
-def _ne_between_e7(from_lat_e7: int, from_lon_e7: int, to_lat_e7: int, to_lon_e7: int) -> tuple[float, float]:
-    north_m = (to_lat_e7 - from_lat_e7) * _LOCATION_SCALING_FACTOR_M
-    mid_lat_rad = math.radians(0.5 * (to_lat_e7 + from_lat_e7) * 1e-7)
-    east_m = (to_lon_e7 - from_lon_e7) * _LOCATION_SCALING_FACTOR_M * max(math.cos(mid_lat_rad), 0.01)
-    return north_m, east_m
-
-
-# --- Options -------------------------------------------------------------------------------
-
-FAULT_KINDS = ("hold", "manual", "disarm", "linkloss", "reboot", "posestop")
-
-
-@dataclass(frozen=True, slots=True)
-class FaultSpec:
-    """A fault at ``at_s`` seconds after the simulator starts; ``duration_s`` for the
-    ones that end (link loss, pose streams stopped), None for "until the end"."""
-
-    kind: str
-    at_s: float
-    duration_s: float | None = None
-
-    @classmethod
-    def parse(cls, text: str) -> FaultSpec:
-        """``KIND@SECONDS[:DURATION]``, e.g. ``hold@12``, ``linkloss@10:5``."""
-        match = re.fullmatch(r"(?P<kind>[a-z]+)@(?P<at>[0-9.]+)(?::(?P<dur>[0-9.]+))?", text.strip())
-        if match is None or match["kind"] not in FAULT_KINDS:
-            raise ValueError(f"fault {text!r}: expected KIND@SECONDS[:DURATION] with KIND one of "
-                             f"{', '.join(FAULT_KINDS)}")
-        try:
-            at_s = float(match["at"])
-            duration_s = float(match["dur"]) if match["dur"] else None
-        except ValueError:
-            raise ValueError(f"fault {text!r}: times must be numbers of seconds") from None
-        return cls(match["kind"], at_s, duration_s)
-
-
-@dataclass(frozen=True, slots=True)
-class MissionWaypoint:
-    lat_e7: int
-    lon_e7: int
-    alt_m: float = 0.0
-
-
-@dataclass(frozen=True, slots=True)
-class VehicleSimOptions:
-    endpoint: str = "tcpin:127.0.0.1:5760"
-    system_id: int = 1
-    component_id: int = 1
-    #: Seconds from boot until the EKF has a position and pre-arm checks pass.
-    startup_delay_s: float = 5.0
-    #: WP_SPEED: the guided speed cap.
-    wp_speed_mps: float = 2.0
-    #: Turn rate cap, like ATC_STR_RAT_MAX (120 deg/s).
-    max_turn_rate_radps: float = math.radians(120.0)
-    #: SCHED_LOOP_RATE: the main loop rate; streams are capped at 0.8 x this.
-    sched_loop_rate_hz: float = 50.0
-    #: GUID_TIMEOUT: stop when no target came for this long.
-    guided_timeout_s: float = 3.0
-    #: Rate of every stream until SET_MESSAGE_INTERVAL changes it (ArduPilot: 1 Hz).
-    default_stream_rate_hz: float = 1.0
-    plant: PlantParams = field(default_factory=PlantParams)
-    #: The rover's start in local NED about the origin.
-    initial_pose: Pose2D = field(default_factory=lambda: Pose2D(0.0, 0.0, 0.0))
-    #: The EKF origin at first boot (ArduPilot SITL's default location).
-    origin_lat_deg: float = -35.363261
-    origin_lon_deg: float = 149.165230
-    origin_alt_m: float = 584.0
-    #: The mission it boots with (item 0, home, is added).
-    mission: tuple[MissionWaypoint, ...] = ()
-    faults: tuple[FaultSpec, ...] = ()
-    initial_mode: int = MODE_MANUAL
-
-    def __post_init__(self) -> None:
-        checks = (("startup_delay_s", self.startup_delay_s >= 0.0),
-                  ("wp_speed_mps", self.wp_speed_mps > 0.0),
-                  ("max_turn_rate_radps", self.max_turn_rate_radps > 0.0),
-                  ("sched_loop_rate_hz", self.sched_loop_rate_hz > 0.0),
-                  ("guided_timeout_s", self.guided_timeout_s > 0.0),
-                  ("default_stream_rate_hz", self.default_stream_rate_hz > 0.0),
-                  ("system_id", 1 <= self.system_id <= 255),
-                  ("component_id", 1 <= self.component_id <= 255),
-                  ("initial_mode", self.initial_mode in _MODES))
-        for name, ok in checks:
-            if not ok:
-                raise ValueError(f"VehicleSimOptions: {name}={getattr(self, name)!r} is out of range")
-        _parse_endpoint(self.endpoint)
-
-    @property
-    def origin_e7(self) -> tuple[int, int]:
-        return round(self.origin_lat_deg * 1e7), round(self.origin_lon_deg * 1e7)
-
-
-def load_mission_file(path: Path, origin_lat_deg: float, origin_lon_deg: float) -> tuple[MissionWaypoint, ...]:
-    """Read a YAML mission: a list (or ``{waypoints: [...]}``) whose entries are either
-    ``{lat_deg, lon_deg[, alt_m]}`` or ``{x_m, y_m[, alt_m]}`` (north/east metres about the origin)."""
-    try:
-        document = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (OSError, yaml.YAMLError) as exc:
-        raise ValueError(f"mission file {path}: {exc}") from exc
-    entries = document.get("waypoints") if isinstance(document, dict) else document
-    if not isinstance(entries, list):
-        raise ValueError(f"mission file {path}: expected a list of waypoints (or a 'waypoints' list)")
-    origin_lat_e7, origin_lon_e7 = round(origin_lat_deg * 1e7), round(origin_lon_deg * 1e7)
-    waypoints: list[MissionWaypoint] = []
-    for index, entry in enumerate(entries):
-        where = f"mission file {path}: waypoint {index}"
-        if not isinstance(entry, dict):
-            raise ValueError(f"{where}: expected a mapping, got {entry!r}")
-        try:
-            alt_m = float(entry.get("alt_m", 0.0))
-            if "lat_deg" in entry or "lon_deg" in entry:
-                lat_e7, lon_e7 = round(float(entry["lat_deg"]) * 1e7), round(float(entry["lon_deg"]) * 1e7)
-            elif "x_m" in entry or "y_m" in entry:
-                lat_e7, lon_e7 = offset_location_e7(origin_lat_e7, origin_lon_e7,
-                                                    float(entry["x_m"]), float(entry["y_m"]))
-            else:
-                raise ValueError("needs lat_deg/lon_deg or x_m/y_m")
-        except KeyError as exc:
-            raise ValueError(f"{where}: missing {exc.args[0]}") from None
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"{where}: {exc}") from None
-        if not (-900_000_000 <= lat_e7 <= 900_000_000 and -1_800_000_000 <= lon_e7 <= 1_800_000_000):
-            raise ValueError(f"{where}: latitude/longitude out of range")
-        waypoints.append(MissionWaypoint(lat_e7, lon_e7, alt_m))
-    return tuple(waypoints)
-
-
-# --- Transports ----------------------------------------------------------------------------
-
-_ByteSink = Callable[[bytes, Any, bool], None]  # (data, peer key, end of datagram)
-_ENDPOINT = re.compile(r"(?P<kind>udpin|udpout|tcpin|tcp):(?P<host>[^:\s]+):(?P<port>\d{1,5})")
-
-
-class _DatagramFace(asyncio.DatagramProtocol):
-    def __init__(self, sink: _ByteSink, remember: Callable[[Any], None]) -> None:
-        self._sink = sink
-        self._remember = remember
-
-    def datagram_received(self, data: bytes, addr: Any) -> None:
-        self._remember(addr)
-        self._sink(data, addr, True)
-
-    def error_received(self, exc: Exception) -> None:
-        log.debug("simulated vehicle: UDP error %s", exc)
-
-
-class _StreamFace(asyncio.Protocol):
-    def __init__(self, server: _Endpoint) -> None:
-        self._server = server
-        self.transport: asyncio.Transport | None = None
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.Transport)
-        self.transport = transport
-        self._server.clients.add(self)
-        log.info("simulated vehicle: TCP client %s connected", transport.get_extra_info("peername"))
-
-    def data_received(self, data: bytes) -> None:
-        self._server.sink(data, id(self), False)
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self._server.clients.discard(self)
-        self._server.forget(id(self))
-
-
-def _parse_endpoint(text: str) -> re.Match[str]:
-    match = _ENDPOINT.fullmatch(text)
-    if match is None or int(match["port"]) > 65535:
-        raise ValueError(f"simulated vehicle endpoint {text!r}: expected udpin:HOST:PORT, "
-                         "udpout:HOST:PORT or tcpin:HOST:PORT")
-    return match
-
-
-class _Endpoint:
-    """udpin / udpout / tcpin, with no dependency on the daemon's drivers."""
-
-    def __init__(self, text: str, sink: _ByteSink, forget: Callable[[Any], None]) -> None:
-        match = _parse_endpoint(text)
-        self.kind = "tcpin" if match["kind"] == "tcp" else match["kind"]
-        self.address = (match["host"], int(match["port"]))
-        self.sink = sink
-        self.forget = forget
-        self.clients: set[_StreamFace] = set()
-        self._udp: asyncio.DatagramTransport | None = None
-        self._server: asyncio.Server | None = None
-        self._peer: Any = None
-
-    async def open(self) -> None:
-        loop = asyncio.get_running_loop()
-        try:
-            if self.kind == "udpin":
-                self._udp, _ = await loop.create_datagram_endpoint(
-                    lambda: _DatagramFace(self.sink, self._remember), local_addr=self.address)
-            elif self.kind == "udpout":
-                self._udp, _ = await loop.create_datagram_endpoint(
-                    lambda: _DatagramFace(self.sink, lambda addr: None), remote_addr=self.address)
-            else:
-                self._server = await loop.create_server(lambda: _StreamFace(self), *self.address)
-        except OSError as exc:
-            raise OSError(f"simulated vehicle: cannot open {self.kind}:{self.address[0]}:{self.address[1]}: "
-                          f"{exc}") from exc
-
-    def _remember(self, addr: Any) -> None:
-        self._peer = addr
-
-    def local_address(self) -> tuple[str, int]:
-        if self._udp is not None:
-            sockname = self._udp.get_extra_info("sockname")
-        else:
-            assert self._server is not None
-            sockname = self._server.sockets[0].getsockname()
-        return str(sockname[0]), int(sockname[1])
-
-    def send(self, data: bytes) -> None:
-        if self._udp is not None:
-            if self.kind == "udpout":
-                self._udp.sendto(data)
-            elif self._peer is not None:
-                self._udp.sendto(data, self._peer)
-            return
-        for client in list(self.clients):
-            if client.transport is not None and not client.transport.is_closing():
-                client.transport.write(data)
-
-    def drop_clients(self) -> None:
-        for client in list(self.clients):
-            if client.transport is not None:
-                client.transport.abort()
-
-    def close(self) -> None:
-        if self._udp is not None:
-            self._udp.close()
-        if self._server is not None:
-            self._server.close()
-        self.drop_clients()
-
-
-# --- The vehicle ---------------------------------------------------------------------------
 
 @dataclass
 class _StoredItem:
@@ -386,8 +135,7 @@ class SimulatedRover:
         self.options = options
         self.plant = DiffDrivePlant(options.plant, options.initial_pose)
         self._mav = mavlink.MAVLink(None, srcSystem=options.system_id, srcComponent=options.component_id)
-        self._parsers: dict[Any, Any] = {}
-        self._endpoint = _Endpoint(options.endpoint, self._on_bytes, self._forget_parser)
+        self._endpoint = VehicleEndpoint(options.endpoint, self._mav, self._on_message)
         self._task: asyncio.Task[None] | None = None
         self._start_s = 0.0
         self._boot_s = 0.0
@@ -416,7 +164,6 @@ class SimulatedRover:
         self.sent: Counter[str] = Counter()
         self.statustexts: list[tuple[int, str]] = []
         self.commands: list[tuple[int, int]] = []  # (command, result)
-        self.rx_bad = 0
         self._statustext_id = 0
         self._intervals_s: dict[int, float | None] = {}
         self._next_due_s: dict[int, float] = {}
@@ -488,7 +235,7 @@ class SimulatedRover:
 
     def pilot_set_mode(self, mode: int) -> None:
         """A pilot's mode switch (no command, no ack)."""
-        log.info("simulated rover: pilot sets %s", _MODES.get(mode, mode))
+        log.info("simulated rover: pilot sets %s", MODE_NAMES.get(mode, mode))
         self._set_mode(mode)
 
     def pilot_disarm(self) -> None:
@@ -497,6 +244,7 @@ class SimulatedRover:
 
     def set_link_lost(self, lost: bool) -> None:
         self.link_lost = lost
+        self._endpoint.deaf = lost
         if lost:
             self._endpoint.drop_clients()
 
@@ -529,7 +277,7 @@ class SimulatedRover:
         """Set the EKF origin; local positions are reported about it from now on."""
         self.origin_e7 = (lat_e7, lon_e7, alt_mm)
         first_lat_e7, first_lon_e7 = self.options.origin_e7
-        self._frame_offset_ne = _ne_between_e7(first_lat_e7, first_lon_e7, lat_e7, lon_e7)
+        self._frame_offset_ne = ne_between_e7(first_lat_e7, first_lon_e7, lat_e7, lon_e7)
         self._send(self._origin_message())
 
     def set_home(self, lat_e7: int, lon_e7: int, alt_mm: int) -> None:
@@ -724,37 +472,22 @@ class SimulatedRover:
         lat_e7, lon_e7, alt_mm = self.home_e7
         north_m = east_m = 0.0
         if self.origin_e7 is not None:
-            north_m, east_m = _ne_between_e7(self.origin_e7[0], self.origin_e7[1], lat_e7, lon_e7)
+            north_m, east_m = ne_between_e7(self.origin_e7[0], self.origin_e7[1], lat_e7, lon_e7)
         return self._mav.home_position_encode(lat_e7, lon_e7, alt_mm, north_m, east_m, 0.0,
                                               [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0)
 
     # -- Receiving
 
-    def _forget_parser(self, key: Any) -> None:
-        self._parsers.pop(key, None)
+    def _on_message(self, msg: Any, peer: Any) -> None:
+        try:
+            self._handle(msg)
+        except Exception:  # the simulator must not die of a message it does not like
+            log.exception("simulated rover: handling %s failed", msg.get_type())
 
-    def _on_bytes(self, data: bytes, key: Any, end_of_datagram: bool) -> None:
-        if self.link_lost:
-            return
-        if end_of_datagram:
-            parser = self._new_parser()  # a datagram holds whole frames: nothing carries over
-        else:
-            parser = self._parsers.get(key)
-            if parser is None:
-                parser = self._parsers[key] = self._new_parser()
-        for msg in parser.parse_buffer(data) or ():
-            if msg.get_type() == "BAD_DATA":
-                self.rx_bad += 1
-                continue
-            try:
-                self._handle(msg)
-            except Exception:  # the simulator must not die of a message it does not like
-                log.exception("simulated rover: handling %s failed", msg.get_type())
-
-    def _new_parser(self) -> Any:
-        parser = mavlink.MAVLink(None)
-        parser.robust_parsing = True
-        return parser
+    @property
+    def rx_bad(self) -> int:
+        """Frames that failed to decode (bad CRC, malformed, truncated, unknown message id)."""
+        return self._endpoint.rx_bad
 
     def _for_us(self, msg: Any) -> bool:
         target = getattr(msg, "target_system", 0)
@@ -829,10 +562,11 @@ class SimulatedRover:
         self.mode = mode
 
     def _command_set_mode(self, mode: int) -> int:
-        if mode not in _MODES:
+        if mode not in MODE_NAMES:
             return int(mavlink.MAV_RESULT_FAILED)
-        if mode in _MODES_NEEDING_POSITION and not (self.ready and self.origin_e7 is not None):
-            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"Mode change to {_MODES[mode]} failed: requires position")
+        if mode in MODES_NEEDING_POSITION and not (self.ready and self.origin_e7 is not None):
+            self.statustext(mavlink.MAV_SEVERITY_WARNING,
+                            f"Mode change to {MODE_NAMES[mode]} failed: requires position")
             return int(mavlink.MAV_RESULT_FAILED)
         self._set_mode(mode)
         return int(mavlink.MAV_RESULT_ACCEPTED)
@@ -1065,63 +799,3 @@ class SimulatedRover:
         self.mission = self.mission[:1]
         self._mission_ack(msg, mavlink.MAV_MISSION_ACCEPTED)
 
-
-# --- The command line ----------------------------------------------------------------------
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The simulated vehicle's options (``options_from_args`` turns them into VehicleSimOptions)."""
-    d = VehicleSimOptions()
-    p = PlantParams()
-    group = parser.add_argument_group("simulated MAVLink vehicle")
-    group.add_argument("--mavlink", "--endpoint", dest="endpoint", default=d.endpoint, metavar="ENDPOINT",
-                       help="udpin:HOST:PORT, udpout:HOST:PORT or tcpin:HOST:PORT (default %(default)s)")
-    group.add_argument("--sysid", type=int, default=d.system_id, help="MAVLink system id (default %(default)s)")
-    group.add_argument("--compid", type=int, default=d.component_id, help="component id (default %(default)s)")
-    group.add_argument("--startup-delay", type=float, default=d.startup_delay_s, metavar="S",
-                       help="seconds until the EKF is ready and arming is allowed (default %(default)s)")
-    group.add_argument("--wp-speed", type=float, default=d.wp_speed_mps, metavar="MPS",
-                       help="WP_SPEED, the guided speed cap (default %(default)s)")
-    group.add_argument("--sched-loop-rate", type=float, default=d.sched_loop_rate_hz, metavar="HZ",
-                       help="SCHED_LOOP_RATE; streams are capped at 0.8x (default %(default)s)")
-    group.add_argument("--guided-timeout", type=float, default=d.guided_timeout_s, metavar="S",
-                       help="GUID_TIMEOUT (default %(default)s)")
-    group.add_argument("--wheel-radius", type=float, default=p.wheel_radius_m, metavar="M")
-    group.add_argument("--track-width", type=float, default=p.track_width_m, metavar="M")
-    group.add_argument("--motor-time-constant", type=float, default=p.motor_time_constant_s, metavar="S")
-    group.add_argument("--max-wheel-speed", type=float, default=p.max_wheel_speed_radps, metavar="RADPS")
-    group.add_argument("--max-wheel-accel", type=float, default=p.max_wheel_accel_radps2, metavar="RADPS2")
-    group.add_argument("--slip", type=float, default=p.slip_fraction, help="mean slip fraction 0..1")
-    group.add_argument("--seed", type=int, default=p.seed)
-    group.add_argument("--x", type=float, default=0.0, metavar="M", help="initial north position")
-    group.add_argument("--y", type=float, default=0.0, metavar="M", help="initial east position")
-    group.add_argument("--yaw-deg", type=float, default=0.0, metavar="DEG", help="initial heading from north")
-    group.add_argument("--origin-lat", type=float, default=d.origin_lat_deg, metavar="DEG")
-    group.add_argument("--origin-lon", type=float, default=d.origin_lon_deg, metavar="DEG")
-    group.add_argument("--origin-alt", type=float, default=d.origin_alt_m, metavar="M")
-    group.add_argument("--mission", type=Path, default=None, metavar="FILE",
-                       help="YAML list of waypoints {lat_deg, lon_deg} or {x_m, y_m} (north/east of the origin)")
-    group.add_argument("--fault", action="append", default=[], metavar="KIND@S[:DUR]",
-                       help=f"inject a fault ({', '.join(FAULT_KINDS)}), e.g. hold@12 or linkloss@10:5")
-
-
-def options_from_args(args: argparse.Namespace) -> VehicleSimOptions:
-    """VehicleSimOptions from parsed arguments; raises ValueError naming a bad one."""
-    plant = PlantParams(wheel_radius_m=args.wheel_radius, track_width_m=args.track_width,
-                        motor_time_constant_s=args.motor_time_constant,
-                        max_wheel_speed_radps=args.max_wheel_speed, max_wheel_accel_radps2=args.max_wheel_accel,
-                        slip_fraction=args.slip, seed=args.seed)
-    mission: tuple[MissionWaypoint, ...] = ()
-    if args.mission is not None:
-        mission = load_mission_file(args.mission, args.origin_lat, args.origin_lon)
-    return VehicleSimOptions(
-        endpoint=args.endpoint, system_id=args.sysid, component_id=args.compid,
-        startup_delay_s=args.startup_delay, wp_speed_mps=args.wp_speed, sched_loop_rate_hz=args.sched_loop_rate,
-        guided_timeout_s=args.guided_timeout, plant=plant,
-        initial_pose=Pose2D(args.x, args.y, wrap_angle_rad(math.radians(args.yaw_deg))),
-        origin_lat_deg=args.origin_lat, origin_lon_deg=args.origin_lon, origin_alt_m=args.origin_alt,
-        mission=mission, faults=tuple(FaultSpec.parse(text) for text in args.fault))
-
-
-async def serve(options: VehicleSimOptions) -> None:
-    """Run the simulated vehicle until cancelled."""
-    await SimulatedRover(options).run()
