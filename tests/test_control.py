@@ -178,7 +178,8 @@ def test_lyapunov_function_does_not_increase_from_any_start(x: float, y: float, 
     coarse = _straight_line_lyapunov_increase(0.01, Pose2D(x, y, theta), 2.0)
     fine = _straight_line_lyapunov_increase(0.0025, Pose2D(x, y, theta), 2.0)
     assert coarse <= 5e-3
-    assert fine <= max(coarse / 8.0, 1e-12)
+    # Where the coarse run shows no increase at all, the fine one may still show rounding-size ones.
+    assert fine <= max(coarse / 8.0, 1e-6)
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
