@@ -1,10 +1,13 @@
 """The MCAP recorder: every signal of a run, written off the control loop, safe against crashes.
 
 The caller's side (the event loop, the scenario runner, driver callbacks,
-logging from any thread) only puts records on a bounded queue: ``write*`` and
+logging from any thread) only appends records to a bounded queue: ``write*`` and
 ``tap`` never block and never raise; when the queue is full the record is
 dropped and counted. A writer thread turns records into JSON, feeds the
-``mcap`` writer (which compresses chunks) and owns the file.
+``mcap`` writer (which compresses chunks) and owns the file. Callers never wake
+it (a wake-up per record costs the caller a lock and both threads a context
+switch, hundreds of times a second): it looks at the queue every
+``WRITER_INTERVAL_S`` and handles what came meanwhile in one go.
 
 Crash safety. ``mcap.writer.Writer.flush()`` (public since mcap 1.4) ends the
 chunk in progress, writes it with its message index and flushes the stream.
@@ -34,11 +37,11 @@ import fcntl
 import logging
 import os
 import platform
-import queue
 import re
 import socket
 import threading
 import time
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import metadata as importlib_metadata
@@ -66,6 +69,9 @@ _COMPRESSION: Final[Mapping[str, CompressionType]] = {
 STATS_INTERVAL_S: Final = 1.0
 #: How long close() waits for a recovery of an old file to finish before interrupting it.
 RECOVERY_CLOSE_WAIT_S: Final = 10.0
+#: How long the writer thread sleeps between looks at its queue (what a record may wait before it is
+#: encoded; a crash loses at most ``flush_interval_s`` anyway).
+WRITER_INTERVAL_S: Final = 0.05
 #: Items the writer thread handles before it looks at its clocks again.
 _BATCH: Final = 256
 _PREFIX_RE: Final = re.compile(r"^[A-Za-z0-9_.-]+$")
@@ -228,7 +234,9 @@ class Recorder:
         self._chunk_size = chunk_size_bytes
         self._recover_on_start = recover_on_start
         self._metadata = checked_metadata
-        self._queue: queue.Queue[_Item] = queue.Queue(maxsize=queue_max_messages)
+        # deque.append and popleft are atomic: the callers' side takes no lock.
+        self._queue: deque[_Item] = deque()
+        self._queue_max = queue_max_messages
 
         self._lock = threading.Lock()
         self._state: Literal["new", "open", "closing", "closed"] = "new"
@@ -307,9 +315,8 @@ class Recorder:
                 self._state = "closing"
                 self._accepting = False
         if not wait_only:
-            self._stop_event.set()
-            with contextlib.suppress(queue.Full):
-                self._queue.put_nowait(_STOP)
+            self._queue.append(_STOP)
+            self._stop_event.set()  # wakes the writer thread
         if self._writer_thread is not None:
             self._writer_thread.join()
         if self._recovery_thread is not None:
@@ -364,7 +371,7 @@ class Recorder:
             messages_rejected=self._rejected,
             bytes_written=self._bytes,
             file_index=self._file_index,
-            queue_depth=self._queue.qsize(),
+            queue_depth=len(self._queue),
         )
 
     def write(self, topic: str, message: dict[str, Any], log_time_ns: int | None = None) -> None:
@@ -415,14 +422,14 @@ class Recorder:
         if not self._accepting:
             self._count_dropped(item[4])
             return
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
-            self._count_dropped(item[4])
-            if not self._overflow_warned:
-                self._overflow_warned = True
-                logger.warning("recorder queue full (%d waiting): dropping records, counted in %s",
-                               self._queue.maxsize, channels.TOPIC_RECORDER_STATS)
+        if len(self._queue) < self._queue_max:
+            self._queue.append(item)
+            return
+        self._count_dropped(item[4])
+        if not self._overflow_warned:
+            self._overflow_warned = True
+            logger.warning("recorder queue full (%d waiting): dropping records, counted in %s",
+                           self._queue_max, channels.TOPIC_RECORDER_STATS)
 
     def _count_dropped(self, count: int) -> None:
         with self._lock:
@@ -508,7 +515,7 @@ class Recorder:
         self._bytes = self._bytes_closed_files + opened.size_bytes()
 
     def _write_stats(self, opened: _OpenFile) -> None:
-        queue_depth = self._queue.qsize()
+        queue_depth = len(self._queue)
         message = {
             "t_monotonic_s": time.monotonic(),
             "run_id": self._run_id,
@@ -519,7 +526,7 @@ class Recorder:
             "bytes_written": self._bytes_closed_files + opened.size_bytes(),
             "queue_depth": queue_depth,
         }
-        if self._overflow_warned and queue_depth < self._queue.maxsize // 2:
+        if self._overflow_warned and queue_depth < self._queue_max // 2:
             self._overflow_warned = False  # the next overflow is a new episode, worth a warning
         self._add(opened, channels.TOPIC_RECORDER_STATS, channels.encode(message), time.time_ns())
 
@@ -578,23 +585,19 @@ class Recorder:
                     self._dropped)
 
     def _take_batch(self, opened: _OpenFile, wait_s: float | None) -> int:
-        """Handle up to ``_BATCH`` queued items, waiting up to ``wait_s`` for the first
-        (None: not at all). Returns how many were handled (the stop sentinel is not counted)."""
-        try:
-            item = self._queue.get_nowait() if wait_s is None else self._queue.get(timeout=wait_s)
-        except queue.Empty:
-            return 0
+        """Handle up to ``_BATCH`` queued items; when there are none, first sleep up to ``wait_s``
+        (at most ``WRITER_INTERVAL_S``; None: not at all, and close() cuts it short). Returns how
+        many were handled (the stop sentinel is not counted)."""
+        items = self._queue
+        if not items and wait_s is not None:
+            self._stop_event.wait(min(wait_s, WRITER_INTERVAL_S))
         handled = 0
-        while True:
+        while items and handled < _BATCH:
+            item = items.popleft()
             if item is not _STOP:
                 self._handle(opened, item)
                 handled += 1
-            if handled >= _BATCH:
-                return handled
-            try:
-                item = self._queue.get_nowait()
-            except queue.Empty:
-                return handled
+        return handled
 
     def _rotation_due(self, opened: _OpenFile, now: float) -> bool:
         if self.rotate_max_bytes is not None and opened.size_bytes() >= self.rotate_max_bytes:
@@ -649,15 +652,14 @@ class Recorder:
     def _discard_until_stopped(self) -> None:
         """After a failure: keep the queue empty (counting drops) until close()."""
         while True:
-            try:
-                item = self._queue.get(timeout=0.5)
-            except queue.Empty:
-                if self._stop_event.is_set():
+            stopped = self._stop_event.wait(0.5)
+            while self._queue:
+                item = self._queue.popleft()
+                if item is _STOP:
                     return
-                continue
-            if item is _STOP:
+                self._count_dropped(item[4])
+            if stopped:
                 return
-            self._count_dropped(item[4])
 
     # --- recovery of files a crash left -------------------------------------------------------
 
