@@ -107,13 +107,24 @@ class Link(abc.ABC):
 
 
 class PoseSource(abc.ABC):
-    """Gives the newest measured pose of the rover."""
+    """Gives the newest measured pose of the rover, and says when there is a new one."""
 
     name: str = "pose"
+    _sample_listeners: tuple[Callable[[], None], ...] = ()
 
     @abc.abstractmethod
     def latest(self) -> PoseSample | None:
         """The newest pose, with the monotonic time it was measured; None before the first."""
+
+    def on_new_sample(self, listener: Callable[[], None]) -> None:
+        """Have ``listener()`` called, on the event loop, each time :meth:`latest` gives a new sample
+        (the control loop then reacts to it rather than waiting for its next tick). It must not block."""
+        self._sample_listeners = (*self._sample_listeners, listener)
+
+    def _announce_sample(self) -> None:
+        """For implementations: call right after :meth:`latest` changed."""
+        for listener in self._sample_listeners:
+            listener()
 
     def fault(self) -> Fault | None:
         """A reason the pose cannot be trusted (beyond staleness, which the

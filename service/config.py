@@ -402,6 +402,9 @@ DaemonPathConfig = Annotated[TrajectoryReference | WaypointReference | MissionRe
 class ControlConfig(Model):
     rate_hz: Annotated[float, Field(gt=0.0, le=1000.0)] = Field(
         100.0, description="Control loop rate on a drift-free monotonic schedule.")
+    react_to_pose: bool = Field(True, description="Run each cycle as soon as a fresh pose arrives within its "
+                                "period instead of at the period's end: the command leaves right after the pose "
+                                "(lower latency) and the rate stays rate_hz. False: cycles only at the ticks.")
     controller: ControllerConfig = Field(
         ControllerConfig(kind="discrete", A=5.0, B=3.0, D=3.0, k2=2.0, k3=6.0),
         description="The discrete-path law (27)-(30). The defaults here are tuned for a rover with its limits on: "

@@ -106,6 +106,8 @@ class ControlLoop:
         self._last_command_s = clock()
         self._last_progress_s = -math.inf
         self.schedule = FixedRateSchedule(self.period_s, clock, self.notifier)
+        if config.control.react_to_pose:
+            pose_source.on_new_sample(self.schedule.wake)
         self.failsafes = FailsafeMonitor(config, pose_source, actuator, self.telemetry, lambda: self._last_command)
         self._metrics = MetricsAccumulator()
         self._last_feedback_s: float | None = None

@@ -206,6 +206,31 @@ def test_pose_pairs_position_with_the_nearest_attitude() -> None:
     run(main())
 
 
+def test_each_new_pose_is_announced_once_and_nothing_else_is() -> None:
+    async def main() -> None:
+        async with running_link("udpin:127.0.0.1:0") as link:
+            pose = AutopilotPose(link, stream_rate_hz=20.0, max_pair_skew_s=0.1)
+            announced: list[object] = []
+            pose.on_new_sample(lambda: announced.append(pose.latest()))
+            ap = await raw_autopilot(link)
+            ap.attitude(1000, yaw=0.10)
+            ap.position(1000, x=1.0, y=2.0)
+            await eventually(lambda: pose.latest() is not None, "a pose")
+            assert announced == [pose.latest()]
+            ap.position(1080, x=1.5, y=2.0)  # waits for its attitude: not a pose yet
+            await asyncio.sleep(0.2)
+            assert len(announced) == 1
+            ap.attitude(1085, yaw=0.20)
+            await eventually(lambda: len(announced) == 2, "the second pose announced")
+            assert announced[1] is pose.latest() and announced[1] is not announced[0]
+            ap.position(1300, x=9.0, y=9.0)  # unpaired: dropped, so not announced
+            ap.attitude(1500, yaw=0.0)
+            await asyncio.sleep(0.2)
+            assert len(announced) == 2
+
+    run(main())
+
+
 def test_clock_offset_is_the_smallest_delay_seen() -> None:
     async def main() -> None:
         async with running_link("udpin:127.0.0.1:0") as link:

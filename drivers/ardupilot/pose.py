@@ -311,6 +311,7 @@ class AutopilotPose(PoseSource):
             source=self.name,
         )
         self._counts["poses"] += 1
+        self._announce_sample()
         if self._reboot_fault is not None and self._trusted_again():
             log.info("%s: pose trusted again after the autopilot reboot", self.name)
             self._reboot_fault = None
