@@ -151,6 +151,17 @@ def thread_cpu_s(native_id: int) -> float:
         return 0.0
 
 
+def daemon_threads_cpu_s(excluded: set[int]) -> dict[str, float]:
+    """CPU time of this process's threads by name (the daemon's: the ``excluded`` simulator's are left out)."""
+    times: dict[str, float] = {}
+    for thread in threading.enumerate():
+        if thread.native_id is None or thread.native_id in excluded:
+            continue
+        name = "event loop" if thread is threading.main_thread() else thread.name.split(" for ")[0]
+        times[name] = times.get(name, 0.0) + thread_cpu_s(thread.native_id)
+    return times
+
+
 def pid_cpu_s(pid: int) -> float:
     """CPU time of a whole process, its finished threads included (clock-tick resolution)."""
     with open(f"/proc/{pid}/stat") as f:
@@ -298,6 +309,7 @@ def child_can_daemon(rate_hz: float, record: bool, seconds: float, measure: str)
         async def measure_while_tracking() -> None:
             await watcher.tracking.wait()
             await asyncio.sleep(1.0)  # past the start ramp
+            threads0 = daemon_threads_cpu_s(simulator.native_ids)
             cpu0, sim0, t0 = process_cpu_s(), simulator.cpu_s(), time.monotonic()
             watcher.keep_commands = True
             if listener is not None:
@@ -307,6 +319,8 @@ def child_can_daemon(rate_hz: float, record: bool, seconds: float, measure: str)
             if listener is not None:
                 listener.recording = False
             cpu1, sim1, t1 = process_cpu_s(), simulator.cpu_s(), time.monotonic()
+            threads1 = daemon_threads_cpu_s(simulator.native_ids)
+            result["threads"] = {name: (threads1[name] - threads0.get(name, 0.0)) / (t1 - t0) for name in threads1}
             result["cpu_fraction"] = ((cpu1 - cpu0) - (sim1 - sim0)) / (t1 - t0)
             result["simulator_fraction"] = (sim1 - sim0) / (t1 - t0)
             result["command_times"] = watcher.command_times
@@ -583,15 +597,20 @@ async def rx_driver(rate_hz: float, seconds: float, tap: Any = None) -> RxFigure
 def stage_rx(seconds: float) -> None:
     print("\n== CAN receive throughput: encoder estimates in, lag = frame timestamp to handling ==")
     print("   (sender, receive thread and event loop share this process and its GIL: the virtual bus is "
-          "in-process)")
+          "in-process; median of 3 runs by lag p99)")
     print(f"   {'rate/s':>8} {'path':>8} {'sent/s':>9} {'handled':>9} {'lag p50':>11} {'lag p99':>11} "
           f"{'lag max':>11}  p99 vs bare")
     best_bare = best_driver = 0.0
     fixed = [220.0, 1000.0, 4000.0]
     search = [8000.0, 12000.0, 16000.0, 24000.0, 32000.0, 48000.0]
     for rate in fixed + search:
-        bare = asyncio.run(rx_bare(rate, seconds))
-        driver = asyncio.run(rx_driver(rate, seconds))
+        # Each path three times, interleaved; the run with the median lag p99 is shown (a shared machine
+        # stalls now and then, for either path).
+        runs: dict[str, list[RxFigures]] = {"bare": [], "daemon": []}
+        for _ in range(3):
+            runs["bare"].append(asyncio.run(rx_bare(rate, seconds)))
+            runs["daemon"].append(asyncio.run(rx_driver(rate, seconds)))
+        bare, driver = (sorted(runs[name], key=lambda f: percentile(f.lags_s, 0.99))[1] for name in ("bare", "daemon"))
         for name, figures in (("bare", bare), ("daemon", driver)):
             lags = figures.lags_s
             extra = ratio(percentile(driver.lags_s, 0.99), percentile(bare.lags_s, 0.99)) if name == "daemon" else ""
@@ -834,8 +853,10 @@ def stage_cpu(seconds: float) -> None:
     rows: list[tuple[str, float, str]] = []
     for record in (False, True):
         figures = run_child(["can-daemon", "100", "1" if record else "0", str(seconds), "cpu"])
+        threads = ", ".join(f"{name} {100 * value:.2f} %" for name, value in sorted(figures["threads"].items())
+                            if value >= 0.0005)
         rows.append((f"CAN, recording {'on' if record else 'off'}", figures["cpu_fraction"],
-                     f"(simulator thread {100 * figures['simulator_fraction']:.1f} % taken off)"))
+                     f"(simulator threads' {100 * figures['simulator_fraction']:.1f} % taken off; {threads})"))
     for record in (False, True):
         fraction = asyncio.run(mavlink_cpu(100.0, record, seconds))
         rows.append((f"MAVLink, recording {'on' if record else 'off'}", fraction, "(vehicle in its own process)"))
@@ -927,7 +948,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if "cpu" in stages:
         stage_cpu(args.seconds)
     if "rx" in stages:
-        stage_rx(min(2.0, short))
+        stage_rx(min(1.5, short))
     if "latency" in stages:
         stage_latency(short * 2)
     if "loop" in stages:

@@ -57,16 +57,15 @@ class FixedRateSchedule:
         cycles that were missed. Returns the time."""
         slot_opens_s = self._next_deadline_s
         self._next_deadline_s += self.period_s
-        now = self.clock()
-        if now < slot_opens_s:
-            await asyncio.sleep(slot_opens_s - now)  # the last cycle ran early: never two in one slot
-            now = self.clock()
-        delay = self._next_deadline_s - now
+        delay = self._next_deadline_s - self.clock()
         if delay > 0.0:
             if not self._fresh:
                 await self._sleep_unless_woken(delay)
             if self._fresh:
                 self.early_cycles += 1
+                early_s = slot_opens_s - self.clock()
+                if early_s > 0.0:
+                    await asyncio.sleep(early_s)  # the last cycle ran early: never two in one slot
         else:
             await asyncio.sleep(0)  # let the drivers run even when late
             if -delay > self.period_s:

@@ -8,6 +8,7 @@ kept from is counted as late.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 
 from service.schedule import FixedRateSchedule
@@ -72,7 +73,7 @@ def test_a_loop_held_up_for_several_periods_counts_one_late_cycle_and_the_skippe
         sched = schedule(period_s)
         sched.restart(time.monotonic())
         await sched.wait_for_deadline()
-        time.sleep(5 * period_s)  # the loop is blocked: the next deadlines pass
+        time.sleep(5 * period_s)  # noqa: ASYNC251  # the loop is blocked on purpose: the next deadlines pass
         await sched.wait_for_deadline()
         return sched
 
@@ -90,10 +91,8 @@ def test_a_cancelled_wait_leaves_the_schedule_usable() -> None:
         task = asyncio.create_task(sched.wait_for_deadline())
         await asyncio.sleep(0.01)
         task.cancel()
-        try:
+        with contextlib.suppress(asyncio.CancelledError):
             await task
-        except asyncio.CancelledError:
-            pass
         sched.restart(time.monotonic())
         asyncio.get_running_loop().call_later(0.01, sched.wake)
         return start, await sched.wait_for_deadline(), sched

@@ -520,9 +520,13 @@ def log_message(time_ns: int, levelno: int, message: str, name: str, file: str, 
     }
 
 
+#: One encoder for every message (``json.dumps`` with options builds a new one per call).
+_ENCODER: Final = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+
+
 def encode(message: Mapping[str, Any]) -> bytes:
     """Compact JSON; NaN and infinity are refused (``ValueError``): they are not JSON."""
-    return json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
+    return _ENCODER.encode(message).encode()
 
 
 # --- Messages back to values ---------------------------------------------------------------
