@@ -829,6 +829,35 @@ async def mavlink_cpu(rate_hz: float, record: bool, seconds: float) -> float:
     return (cpu1 - cpu0) / (t1 - t0)
 
 
+async def mavlink_loop(rate_hz: float, seconds: float) -> list[float]:
+    """The MAVLink daemon's cycle times over ``seconds`` of tracking, read back from its own MCAP log."""
+    with tempfile.TemporaryDirectory(prefix="bench-mavlink-loop-") as tmp:
+        run = MavlinkRun(rate_hz, Path(tmp), relay=False)
+        try:
+            await run.start()
+            await asyncio.sleep(1.0)
+            t0 = time.monotonic()
+            await asyncio.sleep(seconds)
+            t1 = time.monotonic()
+        finally:
+            run.stop()
+        return read_command_times(Path(tmp), t0, t1)
+
+
+def read_command_times(directory: Path, t0: float, t1: float) -> list[float]:
+    """The ``/wheels/command`` times while tracking between ``t0`` and ``t1``, from the MCAP files there."""
+    from mcap.reader import make_reader
+
+    times: list[float] = []
+    for path in sorted(directory.glob("*.mcap")):
+        with path.open("rb") as f:
+            for _, _, message in make_reader(f).iter_messages(topics=["/wheels/command"]):
+                record = json.loads(message.data)
+                if record["state"] == "tracking" and t0 <= record["t_monotonic_s"] <= t1:
+                    times.append(record["t_monotonic_s"])
+    return sorted(times)
+
+
 async def mavlink_latency(rate_hz: float, seconds: float, echo: bool) -> LatencyFigures:
     run = MavlinkRun(rate_hz, None, relay=True, echo=echo)
     try:
@@ -890,36 +919,42 @@ def stage_latency(seconds: float) -> None:
 
 
 def loop_figures(times: Sequence[float], rate_hz: float) -> tuple[int, int, float, float, float]:
-    """(cycles, deadline misses, period p1, p99, std) from the cycles' start times."""
+    """(cycles, missed periods, period p1, p99, std) from the cycles' start times.
+
+    The schedule owes one cycle per period (a cycle that reacts to a fresh pose runs early in its period,
+    one at its deadline at the end), so the periods between the first and the last cycle that hold no
+    cycle are the misses: a late cycle makes the schedule skip whole periods."""
     period_s = 1.0 / rate_hz
     periods = [b - a for a, b in itertools.pairwise(times)]
     if not periods:
         return 0, 0, math.nan, math.nan, math.nan
-    # A cycle misses its deadline when it starts after the next one was due: its slot went by.
-    start = times[0]
-    misses = 0
-    for k, t in enumerate(times):
-        if t - (start + k * period_s) > period_s:
-            misses += 1
-            start = t - k * period_s  # count each late episode once, then follow the new phase
+    owed = round((times[-1] - times[0]) / period_s) + 1
+    misses = max(0, owed - len(times))
     mean = sum(periods) / len(periods)
     std = math.sqrt(sum((p - mean) ** 2 for p in periods) / len(periods))
     return len(times), misses, percentile(periods, 0.01), percentile(periods, 0.99), std
 
 
 def stage_loop(seconds: float) -> None:
-    print("\n== loop rate: CAN daemon with recording on, deadline misses and period spread ==")
-    print(f"   {'rate':>6} {'loop':>7} {'cycles':>7} {'misses':>7} {'miss %':>7} {'period p1':>11} "
+    print("\n== loop rate with recording on: deadline misses and period spread ==")
+    print("   CAN: the simulated rover's thread shares the daemon's process and GIL (its work at 1 kHz shows "
+          "as the daemon's misses);\n   MAVLink: the vehicle in its own process, the cycle times read back "
+          "from the daemon's MCAP log;\n   missed: periods without a cycle (the schedule skips the periods a "
+          "late cycle overran); a cycle reacting to a pose runs early in its period, so periods spread up to 2x")
+    print(f"   {'rate':>6} {'loop':>14} {'cycles':>7} {'missed':>7} {'miss %':>7} {'period p1':>11} "
           f"{'period p99':>11} {'period std':>11}  misses vs bare   (target at 1 kHz: < 0.1 %)")
     for rate in (100.0, 500.0, 1000.0):
-        bare = run_child(["bare-loop", str(rate), str(seconds)])
-        daemon = run_child(["can-daemon", str(rate), "1", str(seconds), "loop"])
-        figures = {}
-        for name, data in (("bare", bare), ("daemon", daemon)):
-            cycles, misses, p1, p99, std = loop_figures(data["command_times"], rate)
-            figures[name] = misses / max(cycles, 1)
-            extra = ratio(figures["daemon"], figures["bare"]) if name == "daemon" else ""
-            print(f"   {rate:6.0f} {name:>7} {cycles:7d} {misses:7d} {100 * misses / max(cycles, 1):6.2f}% "
+        rows = [("bare", run_child(["bare-loop", str(rate), str(seconds)])["command_times"]),
+                ("CAN daemon", run_child(["can-daemon", str(rate), "1", str(seconds), "loop"])["command_times"]),
+                ("MAVLink daemon", asyncio.run(mavlink_loop(rate, seconds)))]
+        bare_misses = math.nan
+        for name, times in rows:
+            cycles, misses, p1, p99, std = loop_figures(times, rate)
+            fraction = misses / max(cycles + misses, 1)
+            if name == "bare":
+                bare_misses = fraction
+            extra = ratio(fraction, bare_misses) if name != "bare" else ""
+            print(f"   {rate:6.0f} {name:>14} {cycles:7d} {misses:7d} {100 * fraction:6.2f}% "
                   f"{ms(p1)} {ms(p99)} {ms(std)}  {extra}")
 
 

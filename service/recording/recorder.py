@@ -74,6 +74,10 @@ RECOVERY_CLOSE_WAIT_S: Final = 10.0
 WRITER_INTERVAL_S: Final = 0.05
 #: Items the writer thread handles before it looks at its clocks again.
 _BATCH: Final = 256
+#: Items the writer thread handles before it lets other threads have the GIL: without this it keeps the
+#: interpreter for a whole batch (milliseconds), and the control loop waits up to the switch interval
+#: (5 ms) for it, which a 1 kHz loop cannot.
+_ITEMS_PER_GIL_YIELD: Final = 8
 _PREFIX_RE: Final = re.compile(r"^[A-Za-z0-9_.-]+$")
 
 
@@ -597,6 +601,8 @@ class Recorder:
             if item is not _STOP:
                 self._handle(opened, item)
                 handled += 1
+                if handled % _ITEMS_PER_GIL_YIELD == 0:
+                    time.sleep(0)  # releases the GIL: a waiting event loop runs now, not in 5 ms
         return handled
 
     def _rotation_due(self, opened: _OpenFile, now: float) -> bool:
