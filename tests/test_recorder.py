@@ -277,6 +277,30 @@ def test_a_full_queue_drops_and_counts_and_never_blocks(
     assert by_topic(messages, "/recorder/stats")[-1]["messages_dropped"] == 40
 
 
+def test_writers_on_several_threads_at_once_lose_nothing_and_keep_their_order(tmp_path: Path) -> None:
+    # The callers' side takes no lock (a deque append): four threads and this one write at the same time.
+    per_writer = 2000
+    recorder = Recorder(tmp_path, queue_max_messages=5 * per_writer + 100)
+
+    def write(name: str) -> None:
+        for i in range(per_writer):
+            recorder.write("/state", channels.state_message(float(i), name, "b", f"{name}-{i}"))
+
+    with recorder:
+        threads = [threading.Thread(target=write, args=(f"w{k}",)) for k in range(4)]
+        for thread in threads:
+            thread.start()
+        write("main")
+        for thread in threads:
+            thread.join()
+    assert recorder.stats().messages_dropped == 0
+    messages, _, _ = read_all(recorder.files[0])
+    states = by_topic(messages, "/state")
+    assert len(states) == 5 * per_writer
+    for name in ("main", "w0", "w1", "w2", "w3"):
+        assert [m["reason"] for m in states if m["from_state"] == name] == [f"{name}-{i}" for i in range(per_writer)]
+
+
 def test_async_with_and_close_never_block_the_loop(
         tmp_path: Path, gated_writer: tuple[threading.Event, threading.Event]) -> None:
     entered, release = gated_writer
