@@ -814,7 +814,16 @@ class MavlinkRun:
         self._tmp.cleanup()
 
 
-async def mavlink_cpu(rate_hz: float, record: bool, seconds: float) -> float:
+def pid_rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return math.nan
+
+
+async def mavlink_cpu(rate_hz: float, record: bool, seconds: float) -> tuple[float, float]:
+    """(CPU fraction, resident MB) of the MAVLink daemon process."""
     with tempfile.TemporaryDirectory(prefix="bench-mavlink-rec-") as tmp:
         run = MavlinkRun(rate_hz, Path(tmp) if record else None, relay=False)
         try:
@@ -824,9 +833,10 @@ async def mavlink_cpu(rate_hz: float, record: bool, seconds: float) -> float:
             cpu0, t0 = pid_cpu_s(run.daemon.pid), time.monotonic()
             await asyncio.sleep(seconds)
             cpu1, t1 = pid_cpu_s(run.daemon.pid), time.monotonic()
+            rss_mb = pid_rss_mb(run.daemon.pid)
         finally:
             run.stop()
-    return (cpu1 - cpu0) / (t1 - t0)
+    return (cpu1 - cpu0) / (t1 - t0), rss_mb
 
 
 async def mavlink_loop(rate_hz: float, seconds: float) -> list[float]:
@@ -887,8 +897,9 @@ def stage_cpu(seconds: float) -> None:
         rows.append((f"CAN, recording {'on' if record else 'off'}", figures["cpu_fraction"],
                      f"(simulator threads' {100 * figures['simulator_fraction']:.1f} % taken off; {threads})"))
     for record in (False, True):
-        fraction = asyncio.run(mavlink_cpu(100.0, record, seconds))
-        rows.append((f"MAVLink, recording {'on' if record else 'off'}", fraction, "(vehicle in its own process)"))
+        fraction, rss_mb = asyncio.run(mavlink_cpu(100.0, record, seconds))
+        rows.append((f"MAVLink, recording {'on' if record else 'off'}", fraction,
+                     f"(vehicle in its own process; daemon resident {rss_mb:.0f} MB)"))
     for name, fraction, note in rows:
         print(f"   {name:<27} {100 * fraction:6.2f} %  {ratio(fraction, bare)} of bare  "
               f"{ratio(fraction, 0.03)} of the 3 % target  {note}")
