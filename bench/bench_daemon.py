@@ -839,6 +839,53 @@ async def mavlink_cpu(rate_hz: float, record: bool, seconds: float) -> tuple[flo
     return (cpu1 - cpu0) / (t1 - t0), rss_mb
 
 
+def sitl_cpu(seconds: float) -> tuple[float, float] | None:
+    """(CPU fraction, messages received per second) of ``neurotrack run`` at 100 Hz with recording, against
+    the real ArduPilot Rover SITL over TCP (found as the SITL tests find it); None when there is none."""
+    if str(REPO) not in sys.path:
+        sys.path.append(str(REPO))  # the SITL harness lives with the tests
+    from tests.sitl.conftest import Sitl, _free_instance, sitl_folder
+
+    folder = sitl_folder()
+    if folder is None:
+        return None
+    with tempfile.TemporaryDirectory(prefix="bench-sitl-") as tmp:
+        work = Path(tmp)
+        sitl = Sitl(folder, work, "rover-skid", _free_instance())
+        daemon: subprocess.Popen[str] | None = None
+        try:
+            sitl.start()
+            sitl.wait_ready_then_real_time()
+            data = json.loads(mavlink_daemon_yaml(0, 100.0, work / "logs"))
+            data["mavlink"]["endpoint"] = sitl.daemon_endpoint
+            config = work / "daemon.yaml"
+            config.write_text(json.dumps(data))
+            daemon = subprocess.Popen([sys.executable, "-m", "service.cli", "run", "--config", str(config)], cwd=REPO,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            assert daemon.stderr is not None
+            for line in daemon.stderr:
+                if "-> tracking" in line:
+                    break
+            threading.Thread(target=daemon.stderr.read, daemon=True).start()  # keep the pipe drained
+            time.sleep(1.0)
+            cpu0, t0 = pid_cpu_s(daemon.pid), time.monotonic()
+            time.sleep(seconds)
+            cpu1, t1 = pid_cpu_s(daemon.pid), time.monotonic()
+        finally:
+            if daemon is not None and daemon.poll() is None:
+                daemon.send_signal(signal.SIGTERM)
+                daemon.wait(20.0)
+            sitl.stop()
+        received = 0
+        from mcap.reader import make_reader
+
+        for path in sorted((work / "logs").glob("*.mcap")):
+            with path.open("rb") as f:
+                for _, _, message in make_reader(f).iter_messages(topics=["/mavlink/rx"]):
+                    received += t0 <= json.loads(message.data)["t_monotonic_s"] <= t1
+    return (cpu1 - cpu0) / (t1 - t0), received / (t1 - t0)
+
+
 async def mavlink_loop(rate_hz: float, seconds: float) -> list[float]:
     """The MAVLink daemon's cycle times over ``seconds`` of tracking, read back from its own MCAP log."""
     with tempfile.TemporaryDirectory(prefix="bench-mavlink-loop-") as tmp:
@@ -900,6 +947,12 @@ def stage_cpu(seconds: float) -> None:
         fraction, rss_mb = asyncio.run(mavlink_cpu(100.0, record, seconds))
         rows.append((f"MAVLink, recording {'on' if record else 'off'}", fraction,
                      f"(vehicle in its own process; daemon resident {rss_mb:.0f} MB)"))
+    sitl = sitl_cpu(seconds)
+    if sitl is None:
+        print("   (no ArduPilot Rover SITL found for the row against the real autopilot: set NEUROTRACK_SITL)")
+    else:
+        rows.append(("MAVLink SITL, recording on", sitl[0],
+                     f"(the real ArduPilot Rover over TCP, {sitl[1]:.0f} messages/s received)"))
     for name, fraction, note in rows:
         print(f"   {name:<27} {100 * fraction:6.2f} %  {ratio(fraction, bare)} of bare  "
               f"{ratio(fraction, 0.03)} of the 3 % target  {note}")
