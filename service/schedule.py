@@ -2,14 +2,17 @@
 
 Cycle ``k`` owns the slot ``(start + (k-1)·period, start + k·period]`` and runs once in it: at the
 slot's end (its deadline) or, when the schedule is told of fresh input (:meth:`FixedRateSchedule.wake`,
-a new pose), as soon as that input arrives within the slot. Reacting to a fresh pose takes the wait
-for the next tick out of the pose-to-wheel latency; the rate stays the fixed one, one cycle per slot,
-and the controller integrates with the measured time between cycles anyway.
+a new pose), as soon as input arrives within the slot. Reacting to a fresh pose takes the wait for
+the next tick out of the pose-to-wheel latency; the rate stays the fixed one, one cycle per slot, and
+the controller integrates with the measured time between cycles anyway. Input that arrived before
+the slot opened does not count: a cycle run at its slot's opening for a pose of the previous slot
+would leave every later pose one slot late, a pattern that would hold for ever.
 """
 
 from __future__ import annotations
 
 import asyncio
+import math
 from collections.abc import Callable
 
 from service.systemd import SystemdNotifier
@@ -37,7 +40,9 @@ class FixedRateSchedule:
         #: Cycles that ran before their deadline because fresh input arrived.
         self.early_cycles = 0
         self._next_deadline_s = 0.0
-        self._fresh = False
+        #: When fresh input last arrived, and the opening of the slot a waiting cycle belongs to.
+        self._fresh_s = -math.inf
+        self._slot_opens_s = math.inf
         self._waiter: asyncio.Future[None] | None = None
 
     def restart(self, at_s: float) -> None:
@@ -45,11 +50,12 @@ class FixedRateSchedule:
         self._next_deadline_s = at_s
 
     def wake(self) -> None:
-        """Fresh input has arrived: the next cycle may run now, once its slot has opened.
-        Called on the event loop (a driver's receive path)."""
-        self._fresh = True
+        """Fresh input has arrived: the waiting cycle runs now if its slot has opened. Called on the
+        event loop (a driver's receive path)."""
+        now = self.clock()
+        self._fresh_s = now
         waiter = self._waiter
-        if waiter is not None:
+        if waiter is not None and now > self._slot_opens_s:
             _release(waiter)
 
     async def wait_for_deadline(self) -> float:
@@ -59,13 +65,10 @@ class FixedRateSchedule:
         self._next_deadline_s += self.period_s
         delay = self._next_deadline_s - self.clock()
         if delay > 0.0:
-            if not self._fresh:
-                await self._sleep_unless_woken(delay)
-            if self._fresh:
+            if self._fresh_s <= slot_opens_s:  # no fresh input in this slot yet
+                await self._sleep_unless_woken(delay, slot_opens_s)
+            if self._fresh_s > slot_opens_s:
                 self.early_cycles += 1
-                early_s = slot_opens_s - self.clock()
-                if early_s > 0.0:
-                    await asyncio.sleep(early_s)  # the last cycle ran early: never two in one slot
         else:
             await asyncio.sleep(0)  # let the drivers run even when late
             if -delay > self.period_s:
@@ -73,19 +76,18 @@ class FixedRateSchedule:
                 self.late_cycles += 1
                 self.overruns += missed
                 self._next_deadline_s += missed * self.period_s
-        self._fresh = False
         self.cycles += 1
         now = self.clock()
         self.notifier.feed_watchdog(now)
         return now
 
-    async def _sleep_unless_woken(self, delay_s: float) -> None:
+    async def _sleep_unless_woken(self, delay_s: float, slot_opens_s: float) -> None:
         loop = asyncio.get_running_loop()
         waiter: asyncio.Future[None] = loop.create_future()
         timer = loop.call_later(delay_s, _release, waiter)
-        self._waiter = waiter
+        self._waiter, self._slot_opens_s = waiter, slot_opens_s
         try:
             await waiter
         finally:
-            self._waiter = None
+            self._waiter, self._slot_opens_s = None, math.inf
             timer.cancel()

@@ -33,24 +33,29 @@ def test_without_fresh_input_every_cycle_waits_for_its_deadline() -> None:
         assert ran_s >= deadline_s - TIMER_SLACK_S
 
 
-def test_fresh_input_runs_the_cycle_at_once_and_the_next_not_before_its_slot() -> None:
+def test_fresh_input_runs_the_cycle_at_once_but_input_from_before_a_slot_does_not_count_for_it() -> None:
     period_s = 0.5
 
-    async def scenario() -> tuple[float, float, float, FixedRateSchedule]:
+    async def scenario() -> tuple[float, float, float, float, FixedRateSchedule]:
         sched = schedule(period_s)
         start = time.monotonic()
         sched.restart(start)
-        asyncio.get_running_loop().call_later(0.01, sched.wake)
+        loop = asyncio.get_running_loop()
+        loop.call_later(0.01, sched.wake)
         first = await sched.wait_for_deadline()
-        sched.wake()  # fresh input straight after the cycle: it belongs to the next slot
+        sched.wake()  # still in the first slot: it must not run the second cycle early
         second = await sched.wait_for_deadline()
-        return start, first, second, sched
+        loop.call_later(0.01, sched.wake)  # within the third slot
+        third = await sched.wait_for_deadline()
+        return start, first, second, third, sched
 
-    start, first, second, sched = asyncio.run(scenario())
+    start, first, second, third, sched = asyncio.run(scenario())
     assert first < start + period_s  # woken: it did not wait for its deadline
-    assert second >= start + period_s - TIMER_SLACK_S  # one cycle per slot: not before the slot opened
-    assert second < start + 2 * period_s  # the input was already there when the slot opened
-    assert sched.cycles == 2 and sched.early_cycles == 2 and sched.late_cycles == 0
+    # Input from the slot before is no trigger: had it run the cycle at its slot's opening, every
+    # later pose would come one slot late.
+    assert second >= start + 2 * period_s - TIMER_SLACK_S
+    assert third < start + 3 * period_s
+    assert sched.cycles == 3 and sched.early_cycles == 2 and sched.late_cycles == 0
 
 
 def test_input_that_came_while_the_cycle_ran_still_counts_for_the_next_one() -> None:
