@@ -281,6 +281,80 @@ class SimulatorThread:
                 await task
 
 
+class LightAxes:
+    """A light stand-in for the two ODrive axes on one thread, for the latency and loop figures: heartbeats
+    at 10 Hz with the state last requested, encoder estimates of both axes at 100 Hz that report the
+    velocity last commanded (so the wheels follow), frames through the project's DBC. Unlike the full
+    simulator it has no event loop and no plant, so it holds the GIL for microseconds, not for a plant
+    step: the daemon's figures are its own, not the simulator's. It stands beside the bare echo's sender,
+    which is just as light."""
+
+    def __init__(self, channel: str) -> None:
+        import cantools
+
+        from service.config import CONFIG_DIR
+
+        self.db = cantools.database.load_file(str(CONFIG_DIR / "odrive_cansimple.dbc"), database_format="dbc")
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.state = {LEFT_NODE: 1, RIGHT_NODE: 1}  # IDLE
+        self.vel_turns_per_s = {LEFT_NODE: 0.0, RIGHT_NODE: 0.0}
+        self.pos_turns = {LEFT_NODE: 0.0, RIGHT_NODE: 0.0}
+        self.native_ids: set[int] = set()
+        self._running = True
+        self._thread = threading.Thread(target=self._main, name="bench-light-axes", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+        assert self._thread.native_id is not None
+        self.native_ids = {self._thread.native_id}
+
+    def cpu_s(self) -> float:
+        return sum(thread_cpu_s(tid) for tid in self.native_ids)
+
+    def stop(self) -> None:
+        self._running = False
+        self._thread.join(2.0)
+        self.bus.shutdown()
+
+    def _frame(self, node: int, name: str, signals: dict[str, float]) -> can.Message:
+        message = self.db.get_message_by_name(name)
+        return can.Message(arbitration_id=node << 5 | message.frame_id, data=message.encode(signals),
+                           is_extended_id=False)
+
+    def _on_command(self, msg: can.Message) -> None:
+        node, cmd = msg.arbitration_id >> 5, msg.arbitration_id & 0x1F
+        if node not in self.state or msg.is_remote_frame:
+            return
+        if cmd == CMD_SET_INPUT_VEL:
+            signals = self.db.get_message_by_frame_id(cmd).decode(msg.data, decode_choices=False)
+            self.vel_turns_per_s[node] = float(signals["Input_Vel"])
+        elif cmd == 0x07:  # Set_Axis_State
+            signals = self.db.get_message_by_frame_id(cmd).decode(msg.data, decode_choices=False)
+            self.state[node] = int(signals["Axis_Requested_State"])
+
+    def _main(self) -> None:
+        period_s = 0.01
+        next_estimate_s = next_heartbeat_s = time.monotonic()
+        while self._running:
+            msg = self.bus.recv(max(0.0, min(next_estimate_s, next_heartbeat_s) - time.monotonic()))
+            if msg is not None:
+                self._on_command(msg)
+                continue
+            now = time.monotonic()
+            if now >= next_estimate_s:
+                for node in (LEFT_NODE, RIGHT_NODE):
+                    self.pos_turns[node] += self.vel_turns_per_s[node] * period_s
+                    self.bus.send(self._frame(node, "Get_Encoder_Estimates", {
+                        "Pos_Estimate": self.pos_turns[node], "Vel_Estimate": self.vel_turns_per_s[node]}))
+                next_estimate_s += period_s
+            if now >= next_heartbeat_s:
+                for node in (LEFT_NODE, RIGHT_NODE):
+                    self.bus.send(self._frame(node, "Heartbeat", {
+                        "Axis_Error": 0, "Axis_State": self.state[node], "Procedure_Result": 0,
+                        "Trajectory_Done_Flag": 0}))
+                next_heartbeat_s += 0.1
+
+
 class _suppress_cancel:
     def __enter__(self) -> None:
         return None
@@ -300,7 +374,9 @@ def child_can_daemon(rate_hz: float, record: bool, seconds: float, measure: str)
     channel = f"bench-daemon-{os.getpid()}"
     with tempfile.TemporaryDirectory(prefix="bench-daemon-") as tmp:
         config = parse_model(DaemonConfig, can_daemon_data(channel, rate_hz, Path(tmp) if record else None), "bench")
-        simulator = SimulatorThread(channel)
+        # CPU: the full simulator, its threads' time taken off; latency and loop: the light stand-in, so
+        # that the simulator's work holding the GIL does not show as the daemon's delays.
+        simulator: SimulatorThread | LightAxes = SimulatorThread(channel) if measure == "cpu" else LightAxes(channel)
         simulator.start()
         listener = WireListener(channel) if measure == "latency" else None
         watcher = _Watcher()
