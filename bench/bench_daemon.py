@@ -24,18 +24,19 @@ with the load in mind; the script prints the load average it started with).
    bare python-can ``Notifier`` + ``AsyncBufferedReader`` that only reads.
 3. **Pose -> wire latency**, p50/p99/max, beside the floor of a bare asyncio
    echo on the same transport:
-   - CAN: the simulated rover's encoder estimates (the right wheel's completes
-     a pose) to the next ``Set_Input_Vel`` frame, both as stamped by the
-     ``virtual`` bus and seen by a passive listener; the floor: an asyncio task
-     answering each such estimate with a frame at once.
+   - CAN: encoder estimates from a light stand-in for the axes (the right
+     wheel's completes a pose) to the next ``Set_Input_Vel`` frame, both as
+     stamped by the ``virtual`` bus and seen by a passive listener; the floor:
+     an asyncio task answering each such estimate with a frame at once.
    - MAVLink: a UDP relay in this process between ``neurotrack sim --mavlink``
      and ``neurotrack run`` (both child processes) stamps each
      LOCAL_POSITION_NED it passes to the daemon and the next
      SET_POSITION_TARGET_LOCAL_NED coming back; the floor: the same relay in
      front of a bare asyncio UDP echo process.
-4. **Loop rate** at 100, 500 and 1,000 Hz: the CAN daemon with recording on
-   (simulator on its own thread), its cycles' deadline misses (a cycle that
-   starts after the next one was due) and the spread of the period between
+4. **Loop rate** at 100, 500 and 1,000 Hz with recording on: the CAN daemon
+   (against a light stand-in for the axes on a thread) and the MAVLink daemon
+   (vehicle in its own process, cycle times read back from the daemon's MCAP
+   log): periods left without a cycle and the spread of the period between
    cycles; baseline: a bare asyncio absolute schedule at the same rate.
 
 Targets (printed next to the figures): daemon with recording <= 3 % of a core;
@@ -1077,8 +1078,8 @@ def loop_figures(times: Sequence[float], rate_hz: float) -> tuple[int, int, floa
 
 def stage_loop(seconds: float) -> None:
     print("\n== loop rate with recording on: deadline misses and period spread ==")
-    print("   CAN: the simulated rover's thread shares the daemon's process and GIL (its work at 1 kHz shows "
-          "as the daemon's misses);\n   MAVLink: the vehicle in its own process, the cycle times read back "
+    print("   CAN: a light stand-in for the axes on a thread of the daemon's process (it shares the GIL);\n"
+          "   MAVLink: the vehicle in its own process, the cycle times read back "
           "from the daemon's MCAP log;\n   missed: periods without a cycle (the schedule skips the periods a "
           "late cycle overran); a cycle reacting to a pose runs early in its period, so periods spread up to 2x")
     print(f"   {'rate':>6} {'loop':>14} {'cycles':>7} {'missed':>7} {'miss %':>7} {'period p1':>11} "
