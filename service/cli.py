@@ -1,4 +1,13 @@
-"""The ``neurotrack`` command: ``run`` (the daemon), ``scenario``, ``sim``, ``review``, ``recover``."""
+"""The ``neurotrack`` command: ``run`` (the daemon), ``check``, ``scenario``, ``sim``, ``review``, ``recover``.
+
+Exit codes (``neurotrack run``; the other verbs use 0, 2 and 4 alike):
+
+- 0: the path finished, or a signal (SIGTERM, SIGINT) stopped the run smoothly;
+- 1: a failsafe stopped the run (a device fault, a stale or lost pose, a CAN fault);
+- 2: a bad config, path, expression or DBC, found before any device is opened;
+- 3: start-up failed: the devices, a first pose or arming did not come in time;
+- 4: an internal error (a bug): the run was still stopped smoothly, and the log says where.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +15,7 @@ import argparse
 import contextlib
 import json
 import logging
+import signal
 import sys
 import time
 from collections.abc import Sequence
@@ -16,6 +26,9 @@ from service.config import ConfigError, DaemonConfig
 from service.tracking.telemetry import TrackerStep
 
 log = logging.getLogger("neurotrack")
+
+#: Exit code of an internal error (see the module docstring); service.runtime uses the same.
+EXIT_INTERNAL = 4
 
 
 def _format_value(value: object) -> str:
@@ -44,6 +57,12 @@ def cmd_scenario(args: argparse.Namespace) -> int:
     if args.controller:
         config = config.model_copy(update={"controller": config.controller.model_copy(
             update={"kind": args.controller})})
+    try:
+        scenario = build_scenario(config, path.parent)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: reference: {exc}") from None
+    except (ValueError, ArithmeticError) as exc:
+        raise ConfigError(f"{path}: reference: {str(exc).strip().splitlines()[0][:240]}") from None
     recorder = None
     with contextlib.ExitStack() as stack:
         on_step = None
@@ -59,7 +78,10 @@ def cmd_scenario(args: argparse.Namespace) -> int:
             def on_step(step: TrackerStep) -> None:
                 write_step(step, log_time_ns=start_ns + round(step.t_s * 1e9))
 
-        result = run_scenario(build_scenario(config, path.parent), on_step=on_step)
+        try:
+            result = run_scenario(scenario, on_step=on_step)
+        except (ValueError, ArithmeticError) as exc:  # an expression failing where the load check did not look
+            raise ConfigError(f"{path}: the scenario failed: {str(exc).strip().splitlines()[0][:240]}") from None
         if recorder is not None:
             for feedback in result.feedback:
                 recorder.write_feedback(feedback, log_time_ns=start_ns + round(feedback.measured_monotonic_s * 1e9))
@@ -98,14 +120,40 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.no_record:
         config = config.model_copy(update={"recorder": config.recorder.model_copy(update={"enabled": False})})
     from drivers.interfaces import DriverInitError
-    from service.runtime import EXIT_STARTUP
+    from service.runtime import EXIT_OK, EXIT_STARTUP
 
     try:
         summary = asyncio.run(run_daemon(config, base_dir, text, source))
     except DriverInitError as exc:  # no such CAN interface, a busy serial port, a port already bound
         print(f"neurotrack: cannot start: {exc}", file=sys.stderr)
         return EXIT_STARTUP
+    except asyncio.CancelledError:  # a signal during start-up, before the control loop ran
+        print("neurotrack: stopped by a signal during start-up; nothing was driven", file=sys.stderr)
+        return EXIT_OK
     return int(summary.exit_code)
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    """``neurotrack check CONFIG``: every check ``run`` makes before it opens a device."""
+    from service.config import load_daemon_config
+    from service.wiring import needs_can, preflight
+
+    config, base_dir, _ = load_daemon_config(args.config)
+    source = str(args.config)
+    reference = preflight(config, base_dir, source)
+    parts = [f"pose from {config.pose_source.kind}", f"actuator {config.actuator.kind}"]
+    if needs_can(config):
+        parts.append(f"CAN {config.can.interface}/{config.can.channel} nodes {config.can.left.node_id} (left) and "
+                     f"{config.can.right.node_id} (right)")
+    if reference is None:
+        parts.append("path: the autopilot's mission")
+    else:
+        length = getattr(reference, "length_m", None)
+        points = getattr(reference, "points", None)
+        parts.append(f"path: {reference.kind}" + (f", {len(points)} points, {length:.2f} m"
+                                                  if points is not None and length is not None else ""))
+    print(f"{source}: ok: " + "; ".join(parts))
+    return 0
 
 
 async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, source: str, *,
@@ -121,11 +169,20 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
     from service.runtime import ControlLoop, run_until_done
     from service.sinks import TeeTelemetry
     from service.systemd import SystemdNotifier
-    from service.wiring import assemble
+    from service.wiring import assemble, preflight
 
+    # Every config problem is found here, before the recorder or any device is opened.
+    reference = preflight(config, base_dir, source)
     notifier = SystemdNotifier()
     recorder = None
+    event_loop = asyncio.get_running_loop()
+    main_task = asyncio.current_task()
+    assert main_task is not None
     async with contextlib.AsyncExitStack() as stack:
+        # Until the control loop runs, a signal cancels the start-up (opening a bus, a socket).
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            event_loop.add_signal_handler(signum, main_task.cancel)
+            stack.callback(event_loop.remove_signal_handler, signum)
         stack.callback(notifier.close)
         if config.recorder.enabled:
             from service.recording.recorder import Recorder, RecorderError
@@ -147,7 +204,7 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
                 handler = recorder.log_handler()
                 logging.getLogger().addHandler(handler)
                 stack.callback(logging.getLogger().removeHandler, handler)
-        assembly = assemble(config, base_dir, tap=recorder.tap if recorder else None)
+        assembly = assemble(config, base_dir, tap=recorder.tap if recorder else None, reference=reference)
         background = []
         if config.sim.enabled:
             simulator = await stack.enter_async_context(embedded_simulator(config, base_dir, sim_faults))
@@ -158,10 +215,8 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
         sinks = [sink for sink in (recorder, observer) if sink is not None]
         loop = ControlLoop(config, assembly.pose_source, assembly.actuator, assembly.reference_factory,
                            telemetry=TeeTelemetry(*sinks), notifier=notifier)
-        event_loop = asyncio.get_running_loop()
-        for signum in (signal.SIGTERM, signal.SIGINT):
+        for signum in (signal.SIGTERM, signal.SIGINT):  # from now on a signal is a smooth stop
             event_loop.add_signal_handler(signum, loop.request_stop, signal.Signals(signum).name)
-            stack.callback(event_loop.remove_signal_handler, signum)
         log.info("neurotrack running: config %s; pose from %s, actuator %s", source, assembly.pose_source.name,
                  assembly.actuator.name)
         summary = await run_until_done(loop, background)
@@ -239,6 +294,14 @@ def cmd_sim(rest: list[str]) -> int:
         options = module.options_from_args(sim_args)
     except ValueError as exc:
         parser.error(str(exc))
+    if not mavlink:
+        from drivers.interfaces import DriverInitError
+        from drivers.odrive.codec import CanSimpleCodec
+
+        try:
+            CanSimpleCodec.load(getattr(options, "dbc_path"))  # noqa: B009 (the ODrive options)
+        except DriverInitError as exc:
+            raise ConfigError(f"--dbc: {str(exc).strip().splitlines()[0][:240]}") from None
 
     async def serve_until_signal() -> None:
         task = asyncio.current_task()
@@ -270,6 +333,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-record", action="store_true", help="do not record to MCAP")
     run.set_defaults(func=cmd_run)
 
+    check = verbs.add_parser("check", help="check a daemon config, its path and its DBC without opening a device")
+    check.add_argument("config", type=Path, help="a daemon YAML config")
+    check.set_defaults(func=cmd_check)
+
     # `sim` takes the simulator module's own options; main() hands them over unparsed.
     verbs.add_parser("sim", add_help=False,
                      help="a simulated rover as its own process: ODrive axes on a CAN bus, or with "
@@ -299,7 +366,28 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    # SIGTERM as SIGINT until an event loop takes both over: loading a config or a path stops at once.
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        return _main(argv)
+    except ConfigError as exc:
+        print(f"neurotrack: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("neurotrack: interrupted during start-up; nothing was driven", file=sys.stderr)
+        return 0
+    except Exception as exc:  # a bug: the traceback goes to the log, one line to the terminal
+        log.critical("internal error", exc_info=True)
+        print(f"neurotrack: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+def _main(argv: Sequence[str] | None) -> int:
     arguments = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     if "sim" in arguments and all(a.startswith("-") for a in arguments[:arguments.index("sim")]):
@@ -316,11 +404,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if func is None:
         parser.print_help()
         return 2
-    try:
-        code: int = func(args)
-    except ConfigError as exc:
-        print(f"neurotrack: {exc}", file=sys.stderr)
-        return 2
+    code: int = func(args)
     return code
 
 

@@ -33,6 +33,7 @@ from service.tracking.paths import (
     TimeWarp,
     Trajectory,
     WaypointPath,
+    check_curve_finite,
     compile_expression,
     figure_eight,
 )
@@ -149,7 +150,12 @@ class ExpressionReference(_TrajectoryRamps):
     y: str = Field(description="y_d(u) in metres.")
 
     def curve(self, base_dir: Path) -> Curve:
-        return NumericCurve(compile_expression(self.x, "reference.x"), compile_expression(self.y, "reference.y"))
+        curve = NumericCurve(compile_expression(self.x, "reference.x"), compile_expression(self.y, "reference.y"))
+        # Checked finite over the whole domain now, not found out mid-run: to the end of the
+        # curve's time, or over the first EXPRESSION_CHECK_ENDLESS_S of an endless one.
+        end_s = self.duration_s if self.duration_s is not None else EXPRESSION_CHECK_ENDLESS_S
+        check_curve_finite(curve, self.warp().u(end_s), "reference (x, y)")
+        return curve
 
 
 class WaypointReference(Model):
@@ -175,6 +181,9 @@ class WaypointReference(Model):
         return load_waypoints(resolve_path(self.file, base_dir))
 
 
+#: An endless expression trajectory is checked finite over this much curve time at load.
+EXPRESSION_CHECK_ENDLESS_S = 3600.0
+
 TrajectoryReference = LineReference | CircleReference | FigureEightReference | ExpressionReference
 ReferenceConfig = Annotated[TrajectoryReference | WaypointReference, Field(discriminator="kind")]
 
@@ -185,17 +194,31 @@ def build_reference(config: TrajectoryReference | WaypointReference, base_dir: P
     return Trajectory(config.curve(base_dir), config.warp())
 
 
+#: A waypoint file larger than this is refused before it is parsed: YAML loads at roughly
+#: 40,000 points a second here, so this bounds start-up to a few seconds (about 170,000 points).
+WAYPOINT_FILE_MAX_BYTES = 4 * 1024 * 1024
+
+
 def load_waypoints(path: Path) -> list[tuple[float, float]]:
-    """Read a waypoint file: YAML with ``frame: local_ned`` and ``points: [[x, y], ...]`` in metres."""
+    """Read a waypoint file: YAML with ``frame: local_ned`` and ``points: [[x, y], ...]`` in metres.
+
+    At most ``WAYPOINT_FILE_MAX_BYTES``; aliases bounded as in :func:`read_yaml`.
+    """
     try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise ConfigError(f"{path}: cannot read waypoint file: {exc}") from None
+        size = path.stat().st_size
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read waypoint file: {exc.strerror or exc}") from None
+    if path.is_dir():
+        raise ConfigError(f"{path}: is a directory, not a waypoint file")
+    if size > WAYPOINT_FILE_MAX_BYTES:
+        raise ConfigError(f"{path}: waypoint file of {size / 1e6:.1f} MB; the limit is "
+                          f"{WAYPOINT_FILE_MAX_BYTES / 1e6:.1f} MB (about 170,000 points): thin the path")
+    data = read_yaml(path)
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: a waypoint file is a mapping with 'frame' and 'points'")
     frame = data.get("frame")
     if frame != "local_ned":
-        raise ConfigError(f"{path}: frame must be 'local_ned' (x north, y east, metres), got {frame!r}")
+        raise ConfigError(f"{path}: frame must be 'local_ned' (x north, y east, metres), got {frame!r:.60}")
     points = data.get("points")
     if not isinstance(points, list):
         raise ConfigError(f"{path}: 'points' must be a list of [x_m, y_m] pairs")
@@ -203,13 +226,16 @@ def load_waypoints(path: Path) -> list[tuple[float, float]]:
     for index, point in enumerate(points):
         if not (isinstance(point, list | tuple) and len(point) == 2
                 and all(isinstance(c, int | float) and not isinstance(c, bool) for c in point)):
-            raise ConfigError(f"{path}: points[{index}] must be [x_m, y_m], got {point!r}")
+            raise ConfigError(f"{path}: points[{index}] must be [x_m, y_m], got {point!r:.60}")
         x, y = float(point[0]), float(point[1])
         if not (math.isfinite(x) and math.isfinite(y)):
             raise ConfigError(f"{path}: points[{index}] is not finite: {point!r}")
         parsed.append((x, y))
     if len(parsed) < 2:
         raise ConfigError(f"{path}: a waypoint path needs at least 2 points, got {len(parsed)}")
+    if all(p == parsed[0] for p in parsed):
+        raise ConfigError(f"{path}: a waypoint path needs two distinct points; all {len(parsed)} are at "
+                          f"{parsed[0]}")
     return parsed
 
 
@@ -294,10 +320,12 @@ ModelT = TypeVar("ModelT", bound=BaseModel)
 
 
 def format_validation_error(error: ValidationError, source: str) -> str:
-    lines = [f"{source}: invalid configuration ({error.error_count()} problem(s))"]
+    """One line per problem, each naming the file, the field and what is wrong."""
+    lines = []
     for item in error.errors():
         where = ".".join(str(part) for part in item["loc"]) or "(top level)"
-        lines.append(f"  {where}: {item['msg']}")
+        message = str(item["msg"]).removeprefix("Value error, ")
+        lines.append(f"{source}: {where}: {message[:300]}")
     return "\n".join(lines)
 
 
@@ -308,19 +336,86 @@ def parse_model(model: type[ModelT], data: Any, source: str) -> ModelT:
         raise ConfigError(format_validation_error(exc, source)) from None
 
 
-def read_yaml(path: Path) -> Any:
+#: Alias expansion may add at most this many nodes to a YAML document (a "billion laughs"
+#: file of a few hundred bytes otherwise expands to gigabytes).
+YAML_MAX_ALIAS_EXPANSION = 10_000
+#: A configuration file larger than this is refused before it is parsed.
+CONFIG_FILE_MAX_BYTES = 1024 * 1024
+
+
+class _BoundedAliasLoader(yaml.SafeLoader):
+    """The safe loader, refusing a document whose aliases expand it by more than the bound."""
+
+    def compose_document(self) -> Any:
+        node = super().compose_document()
+        unique: set[int] = set()
+        expanded: dict[int, int] = {}
+
+        def size(n: yaml.Node, depth: int) -> int:
+            if depth > 200:
+                raise yaml.YAMLError("nested more than 200 levels deep")
+            unique.add(id(n))
+            if id(n) in expanded:
+                return expanded[id(n)]
+            total = 1
+            if isinstance(n, yaml.SequenceNode):
+                total += sum(size(child, depth + 1) for child in n.value)
+            elif isinstance(n, yaml.MappingNode):
+                total += sum(size(k, depth + 1) + size(v, depth + 1) for k, v in n.value)
+            expanded[id(n)] = total
+            if total - len(unique) > YAML_MAX_ALIAS_EXPANSION:
+                raise yaml.YAMLError(f"aliases expand the document beyond {YAML_MAX_ALIAS_EXPANSION} extra "
+                                     "nodes: refused")
+            return total
+
+        if node is not None:
+            size(node, 0)
+        return node
+
+
+def _may_have_anchors(text: str) -> bool:
+    return "&" in text
+
+
+def parse_yaml_text(text: str, source: str) -> Any:
+    """YAML, safely: libyaml where the text cannot hold an alias (fast for big waypoint
+    files), the bounded pure-Python loader otherwise. Raises :class:`ConfigError`."""
     try:
+        if _may_have_anchors(text):
+            return yaml.load(text, Loader=_BoundedAliasLoader)
+        return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ConfigError(f"{source}: not valid YAML{where}: {str(problem)[:200]}") from None
+    except RecursionError:
+        raise ConfigError(f"{source}: not valid YAML: nested too deeply") from None
+
+
+def read_yaml(path: Path, max_bytes: int | None = None) -> Any:
+    """Read and parse a YAML file; any problem is a one-line :class:`ConfigError` naming it."""
+    limit = max_bytes if max_bytes is not None else max(CONFIG_FILE_MAX_BYTES, WAYPOINT_FILE_MAX_BYTES)
+    try:
+        if path.is_dir():
+            raise ConfigError(f"{path}: is a directory, not a YAML file")
+        size = path.stat().st_size
+        if size > limit:
+            raise ConfigError(f"{path}: {size / 1e6:.1f} MB; the limit is {limit / 1e6:.1f} MB")
         text = path.read_text()
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a text file: {exc.reason} at byte {exc.start}") from None
+    return parse_yaml_text(text, str(path))
 
 
 def load_scenario(path: Path) -> ScenarioConfig:
-    return parse_model(ScenarioConfig, read_yaml(path), str(path))
+    data = read_yaml(path, CONFIG_FILE_MAX_BYTES)
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a scenario is a mapping (name, duration_s, reference, ...), "
+                          f"got {type(data).__name__}")
+    return parse_model(ScenarioConfig, data, str(path))
 
 
 def find_scenario(name_or_file: str) -> Path:
@@ -491,6 +586,9 @@ class DaemonConfig(Model):
                              "every smooth stop decelerates at these rates")
         if math.isinf(lim.max_wheel_speed_mps):
             raise ValueError("rover.limits.max_wheel_speed_mps must be finite for the daemon")
+        if self.can.left.node_id == self.can.right.node_id:
+            raise ValueError(f"can.left.node_id and can.right.node_id are both {self.can.left.node_id}: each wheel's "
+                             "axis needs its own CAN node id")
         if isinstance(self.control.path, MissionReference) and "mavlink" not in (self.pose_source.kind,
                                                                                 self.actuator.kind):
             raise ValueError("control.path.kind 'mission' needs a MAVLink link (pose_source or actuator kind mavlink)")
@@ -509,7 +607,10 @@ def load_daemon_config(path: Path | None) -> tuple[DaemonConfig, Path, str]:
     if path is None:
         config = DaemonConfig(sim=SimConfig(enabled=True))
         return config, CONFIG_DIR, yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
-    data = read_yaml(path)
+    data = read_yaml(path, CONFIG_FILE_MAX_BYTES)
     if data is None:
         data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a daemon config is a mapping of sections (rover, control, can, ...), "
+                          f"got {type(data).__name__}")
     return parse_model(DaemonConfig, data, str(path)), path.resolve().parent, path.read_text()

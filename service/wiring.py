@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from drivers.interfaces import Actuator, Link, PoseSource, RawTap
-from service.config import DaemonConfig, MissionReference, build_reference, resolve_path
+from service.config import ConfigError, DaemonConfig, MissionReference, build_reference, resolve_path
 from service.runtime import ReferenceFactory
 from service.tracking.paths import Reference, WaypointPath
 from service.tracking.types import Pose2D
@@ -55,13 +55,48 @@ def _mavlink_link(config: DaemonConfig, tap: RawTap | None) -> Link:
                        target_component=mav.target_component, tap=tap)
 
 
-def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) -> Assembly:
-    """The links and roles the config asks for; the reference is checked now
-    (a bad waypoint file fails before any device is touched)."""
+def needs_can(config: DaemonConfig) -> bool:
+    return config.pose_source.kind == "wheel_odometry" or config.actuator.kind == "odrive"
+
+
+def _first_line(text: str, limit: int = 240) -> str:
+    line = text.strip().splitlines()[0] if text.strip() else text
+    line = line.encode("ascii", "backslashreplace").decode("ascii")  # a garbage file's bytes, shown as escapes
+    return line if len(line) <= limit else line[:limit] + "..."
+
+
+def preflight(config: DaemonConfig, base_dir: Path, source: str) -> Reference | None:
+    """Everything in a config that can be checked without a device, checked now: the path
+    (waypoint files, expressions over their whole domain) and the DBC. Raises a one-line
+    :class:`ConfigError` naming the config file, the field and what is wrong. Returns the
+    path's reference (None for a mission, which comes from the autopilot)."""
+    reference: Reference | None = None
+    path = config.control.path
+    if not isinstance(path, MissionReference):
+        try:
+            reference = build_reference(path, base_dir)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: control.path: {exc}") from None
+        except (ValueError, ArithmeticError) as exc:  # the path's own checks, an expression refused
+            raise ConfigError(f"{source}: control.path: {_first_line(str(exc))}") from None
+    if needs_can(config):
+        from drivers.interfaces import DriverInitError
+        from drivers.odrive.codec import CanSimpleCodec
+
+        try:
+            CanSimpleCodec.load(resolve_path(config.can.dbc, base_dir))
+        except DriverInitError as exc:
+            raise ConfigError(f"{source}: can.dbc: {_first_line(str(exc))}") from None
+    return reference
+
+
+def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None, *,
+             reference: Reference | None = None) -> Assembly:
+    """The links and roles the config asks for. ``reference`` is the one :func:`preflight`
+    built (built here when not given)."""
     links: dict[str, Link] = {}
-    needs_can = config.pose_source.kind == "wheel_odometry" or config.actuator.kind == "odrive"
     needs_mavlink = "mavlink" in (config.pose_source.kind, config.actuator.kind)
-    if needs_can:
+    if needs_can(config):
         links["can"] = _odrive_link(config, base_dir, tap)
     if needs_mavlink:
         links["mavlink"] = _mavlink_link(config, tap)
@@ -127,10 +162,10 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
 
         factory: ReferenceFactory = mission_reference
     else:
-        reference = build_reference(path, base_dir)
+        fixed: Reference = reference if reference is not None else build_reference(path, base_dir)
 
         async def fixed_reference(robot: Pose2D) -> Reference:
-            return reference
+            return fixed
 
         factory = fixed_reference
     return Assembly(list(links.values()), pose_source, actuator, factory, dict(links))

@@ -21,6 +21,7 @@ import ast
 import bisect
 import itertools
 import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -142,31 +143,120 @@ _EXPRESSION_NAMES: dict[str, Any] = {
 _ALLOWED_NODES = (ast.Expression, ast.BinOp, ast.UnaryOp, ast.Call, ast.Name, ast.Load, ast.Constant,
                   ast.Add, ast.Sub, ast.Mult, ast.Div, ast.Pow, ast.Mod, ast.USub, ast.UAdd)
 
+#: Bounds of an expression: its text, its syntax tree, its numbers, its exponents, and the
+#: time its check over the whole domain may take. All arithmetic is in floats (an integer
+#: literal becomes a float), so nothing can grow beyond a float: ``9**9**9`` overflows at
+#: once instead of computing a number with 370 million digits.
+EXPRESSION_MAX_CHARS = 1000
+EXPRESSION_MAX_NODES = 300
+EXPRESSION_MAX_CONSTANT = 1e12
+EXPRESSION_MAX_EXPONENT = 64.0
+EXPRESSION_CHECK_MAX_S = 2.0
+#: Points at which an expression is checked finite over its domain at load.
+EXPRESSION_CHECK_POINTS = 2001
+
+
+class ExpressionError(ValueError):
+    """An expression that is refused at load, or that fails when evaluated."""
+
+
+def _bounded_pow(base: float, exponent: float) -> float:
+    if not abs(exponent) <= EXPRESSION_MAX_EXPONENT:
+        raise ExpressionError(f"exponent {exponent!r} is beyond +-{EXPRESSION_MAX_EXPONENT:g}")
+    return math.pow(base, exponent)
+
+
+class _FloatArithmetic(ast.NodeTransformer):
+    """Integer literals to floats, ``a ** b`` to a bounded float power."""
+
+    def visit_Constant(self, node: ast.Constant) -> ast.AST:
+        value = node.value
+        assert isinstance(value, int | float)  # compile_expression refused every other constant
+        return ast.copy_location(ast.Constant(float(value)), node)
+
+    def visit_BinOp(self, node: ast.BinOp) -> ast.AST:
+        self.generic_visit(node)
+        if isinstance(node.op, ast.Pow):
+            call = ast.Call(func=ast.Name("_pow", ast.Load()), args=[node.left, node.right], keywords=[])
+            return ast.copy_location(call, node)
+        return node
+
 
 def compile_expression(text: str, where: str) -> Callable[[float], float]:
     """Compile a math expression in ``u`` (e.g. ``"2*sin(0.5*u)"``) into a function.
 
-    Only arithmetic, numbers, ``u`` and the functions of :mod:`math` listed in
-    ``_EXPRESSION_NAMES`` are allowed; anything else is refused, naming ``where``.
+    Only real-valued arithmetic (``+ - * / % **``), numbers, ``u`` and the functions of
+    :mod:`math` listed in ``_EXPRESSION_NAMES`` are allowed: no strings or bytes, no
+    attributes, subscripts, lambdas or other names; the text, the tree, the numbers and
+    the exponents are bounded (``EXPRESSION_MAX_*``). Anything else is refused with an
+    :class:`ExpressionError` naming ``where``. The function raises an
+    :class:`ExpressionError` naming ``where`` and ``u`` if its value is not a finite
+    number (an overflow, a math domain error, a division by zero).
     """
+    if not isinstance(text, str):
+        raise ExpressionError(f"{where}: an expression is text, got {type(text).__name__}")
+    if len(text) > EXPRESSION_MAX_CHARS:
+        raise ExpressionError(f"{where}: expression of {len(text)} characters; the limit is {EXPRESSION_MAX_CHARS}")
     try:
         tree = ast.parse(text, mode="eval")
     except SyntaxError as exc:
-        raise ValueError(f"{where}: not a valid expression {text!r}: {exc.msg}") from None
-    for node in ast.walk(tree):
+        raise ExpressionError(f"{where}: not a valid expression {text!r}: {exc.msg}") from None
+    except (ValueError, MemoryError, RecursionError) as exc:  # NUL bytes, absurd nesting
+        raise ExpressionError(f"{where}: not a valid expression: {exc}") from None
+    nodes = list(ast.walk(tree))
+    if len(nodes) > EXPRESSION_MAX_NODES:
+        raise ExpressionError(f"{where}: expression has {len(nodes)} syntax nodes; the limit is "
+                              f"{EXPRESSION_MAX_NODES}")
+    for node in nodes:
         if not isinstance(node, _ALLOWED_NODES):
-            raise ValueError(f"{where}: {type(node).__name__} is not allowed in {text!r}")
+            raise ExpressionError(f"{where}: {type(node).__name__} is not allowed in {text!r}")
+        if isinstance(node, ast.Constant):
+            value = node.value
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ExpressionError(f"{where}: only real numbers are allowed, not {type(value).__name__} "
+                                      f"{value!r:.40} in {text!r:.80}")
+            if not abs(value) <= EXPRESSION_MAX_CONSTANT:
+                raise ExpressionError(f"{where}: number {value!r:.40} is beyond +-{EXPRESSION_MAX_CONSTANT:g}")
         if isinstance(node, ast.Name) and node.id != "u" and node.id not in _EXPRESSION_NAMES:
-            raise ValueError(f"{where}: unknown name {node.id!r} in {text!r} (use u and math functions)")
-        if isinstance(node, ast.Call) and not isinstance(node.func, ast.Name):
-            raise ValueError(f"{where}: only plain function calls are allowed in {text!r}")
+            raise ExpressionError(f"{where}: unknown name {node.id!r} in {text!r} (use u and math functions)")
+        if isinstance(node, ast.Call) and (not isinstance(node.func, ast.Name) or node.keywords):
+            raise ExpressionError(f"{where}: only plain function calls are allowed in {text!r}")
+    tree = ast.fix_missing_locations(_FloatArithmetic().visit(tree))
     code = compile(tree, where, "eval")
+    names: dict[str, Any] = {**_EXPRESSION_NAMES, "_pow": _bounded_pow}
 
     def evaluate(u: float) -> float:
-        return float(eval(code, {"__builtins__": {}}, {**_EXPRESSION_NAMES, "u": u}))
+        try:
+            value = eval(code, {"__builtins__": {}}, {**names, "u": float(u)})
+        except ExpressionError as exc:
+            raise ExpressionError(f"{where}: at u = {u:.6g}: {exc}") from None
+        except (ArithmeticError, ValueError, TypeError) as exc:  # overflow, math domain, wrong arity
+            raise ExpressionError(f"{where}: at u = {u:.6g}: {text!r} fails: {exc}") from None
+        if not (isinstance(value, float) and math.isfinite(value)):
+            raise ExpressionError(f"{where}: at u = {u:.6g}: {text!r} is {value!r}, not a finite number")
+        return value
 
     evaluate(0.0)  # fail now, naming the expression, rather than mid-run
     return evaluate
+
+
+def check_curve_finite(curve: Curve, u_end: float, where: str) -> None:
+    """Check the curve, its derivatives and its heading finite at ``EXPRESSION_CHECK_POINTS``
+    points of ``[0, u_end]``, within ``EXPRESSION_CHECK_MAX_S``; raise :class:`ExpressionError`
+    naming ``where`` and the first ``u`` where it is not."""
+    if not (math.isfinite(u_end) and u_end >= 0.0):
+        raise ExpressionError(f"{where}: the curve's domain [0, {u_end!r}] is not finite")
+    started = time.perf_counter()
+    count = EXPRESSION_CHECK_POINTS
+    for index in range(count):
+        u = u_end * index / (count - 1)
+        values = (*curve.position(u), *curve.derivatives(u))
+        if not all(math.isfinite(v) for v in values):
+            raise ExpressionError(f"{where}: not finite at u = {u:.6g} (position and derivatives {values})")
+        if time.perf_counter() - started > EXPRESSION_CHECK_MAX_S:
+            raise ExpressionError(f"{where}: evaluating the curve over u in [0, {u_end:.6g}] took more than "
+                                  f"{EXPRESSION_CHECK_MAX_S:g} s at {index} of {count} points: too costly to "
+                                  "run at the control rate")
 
 
 # --- time warp: start and stop ramps on a trajectory ------------------------------------
@@ -280,15 +370,21 @@ class WaypointPath:
     #: smoothed by the neurons like any other.
     END_SNAP_M = 0.01
 
+    #: The most points a path may have: more is refused with this number named.
+    MAX_POINTS = 1_000_000
+
     def __init__(self, points: Sequence[tuple[float, float]], v0_mps: float, tau_s: float, tau2_m: float) -> None:
+        """Linear in the number of points (one pass each for checks, segments and arc lengths)."""
         if len(points) < 2:
             raise ValueError(f"a waypoint path needs at least 2 points, got {len(points)}")
+        if len(points) > self.MAX_POINTS:
+            raise ValueError(f"a waypoint path has at most {self.MAX_POINTS} points, got {len(points)}")
         for index, (x, y) in enumerate(points):
             require_finite(f"waypoint {index}", "x_m y_m", x, y)
         segments = [(a, b) for a, b in itertools.pairwise(points) if math.dist(a, b) > 0.0]
         if not segments:
-            raise ValueError("a waypoint path needs two distinct points")
-        if not v0_mps > 0.0:
+            raise ValueError(f"a waypoint path needs two distinct points; all {len(points)} are at {points[0]}")
+        if not (math.isfinite(v0_mps) and v0_mps > 0.0):
             raise ValueError(f"waypoint path: v0_mps must be > 0, got {v0_mps}")
         self.points = [(float(x), float(y)) for x, y in points]
         self.v0_mps = v0_mps
@@ -296,12 +392,12 @@ class WaypointPath:
         self.tau2_m = tau2_m
         self._segments = segments
         self._lengths = [math.dist(a, b) for a, b in segments]
-        self._starts_m = [sum(self._lengths[:i]) for i in range(len(segments))]
+        self._starts_m = list(itertools.accumulate(self._lengths[:-1], initial=0.0))
         self._headings = [math.atan2(b[1] - a[1], b[0] - a[0]) for a, b in segments]
         #: Per segment: start point, unit direction, length, arc length at its start.
         self._geometry = [(a[0], a[1], (b[0] - a[0]) / length, (b[1] - a[1]) / length, length, start)
                           for (a, b), length, start in zip(segments, self._lengths, self._starts_m, strict=True)]
-        self.length_m = sum(self._lengths)
+        self.length_m = math.fsum(self._lengths)
         self.reset()
 
     def reset(self) -> None:
