@@ -91,7 +91,8 @@ BAD_EXPRESSIONS = [
     ("1/(u - u)", "at u = "),
     ("2*(u", "not a valid expression"),
     ("1j * u", "only real numbers"),
-    ("u" + " + u" * 400, "syntax nodes"),
+    ("u" + " + u" * 400, "the limit is 1000"),
+    ("u" + "+u" * 200, "syntax nodes"),
 ]
 
 
