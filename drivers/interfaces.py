@@ -115,6 +115,10 @@ class PoseSource(abc.ABC):
     def latest(self) -> PoseSample | None:
         """The newest pose, with the monotonic time it was measured; None before the first."""
 
+    def describe(self) -> str:
+        """What this pose comes from (link, channel, ids), for start-up errors."""
+        return self.name
+
     def fault(self) -> Fault | None:
         """A reason the pose cannot be trusted (beyond staleness, which the
         runtime judges from ``measured_monotonic_s``), e.g. an autopilot reboot."""
@@ -146,6 +150,10 @@ class Actuator(abc.ABC):
     async def disarm(self) -> None:
         """Stop obeying: zero velocity, then axes idle (or the autopilot to HOLD
         when configured). Never raises; best effort on a broken link."""
+
+    def describe(self) -> str:
+        """What this actuator drives (link, channel, ids, what was heard), for start-up errors."""
+        return self.name
 
     def feedback(self) -> WheelFeedback | None:
         """The newest measured wheel speeds, when the device reports them."""

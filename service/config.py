@@ -456,6 +456,10 @@ class CanConfig(Model):
     heartbeat_timeout_s: PositiveFloat = Field(0.5, description="An axis silent this long is lost (failsafe). "
                                                "ODrive heartbeats come at 10 Hz by default.")
     arm_timeout_s: PositiveFloat = Field(3.0, description="How long closed-loop control may take to confirm.")
+    max_receive_lag_s: PositiveFloat = Field(
+        0.2, description="Failsafe when the mean receive lag (a frame's kernel timestamp to its handling by the "
+        "daemon, over half a second) exceeds this: the daemon would be steering on a picture of the axes this "
+        "old. Measured per frame and recorded (lag_s on /can/rx, rx_lag_max_ms in the summary).")
 
 
 class MavlinkConfig(Model):
@@ -513,6 +517,10 @@ class ControlConfig(Model):
 
 class FailsafeConfig(Model):
     pose_stale_s: PositiveFloat = Field(0.25, description="A pose older than this: smooth stop.")
+    pose_hold_s: PositiveFloat = Field(
+        0.1, description="A pose older than this (no new one since) is not tracked from: the commands ramp toward "
+        "zero within the acceleration limits until a new pose comes, so they never grow on a frozen pose. Above "
+        "the pose source's period (CAN odometry 100 Hz, MAVLink 20 Hz); below pose_stale_s.")
     wheel_follow_tolerance_mps: PositiveFloat = Field(
         0.3, description="A wheel whose measured rim speed differs from its command by more than this ...")
     wheel_follow_time_s: PositiveFloat = Field(0.5, description="... for this long is not following: smooth stop.")

@@ -18,7 +18,8 @@ from service.tracking.types import PoseSample, Twist2D
 
 @dataclass(frozen=True)
 class Ending:
-    """Why tracking ended: ``kind`` is finished, stop_request, failsafe or takeover."""
+    """Why tracking ended: ``kind`` is finished, stop_request, failsafe, takeover or internal
+    (an exception from a part of the daemon)."""
 
     cause: str
     kind: str
@@ -56,6 +57,11 @@ class FailsafeMonitor:
         if failed is not None and self.config.recorder.stop_on_error:
             return Ending(f"recorder failed: {failed}", "failsafe")
         return None
+
+    def pose_held(self, now: float, sample: PoseSample) -> bool:
+        """The pose is older than ``pose_hold_s`` (but not yet stale): no command may be
+        computed from it; the loop ramps toward zero until a new one comes."""
+        return now - sample.measured_monotonic_s > self.config.failsafe.pose_hold_s
 
     def wheels_not_following(self, now: float) -> str | None:
         """Why a wheel is not following its command (off by more than the tolerance for longer than the

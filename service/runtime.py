@@ -9,8 +9,14 @@ its reason and recorded on ``/state``)::
        first pose) confirmed)                      limits, then disarm)
 
 Every way out of ``tracking`` goes through ``stopping``: the path finished,
-SIGTERM/SIGINT, or a failsafe (stale pose, non-finite pose, a device fault, a
-wheel that does not follow its command, a failed recorder when so configured).
+SIGTERM/SIGINT, a failsafe (stale pose, non-finite pose, a device fault, a
+wheel that does not follow its command, a failed recorder when so configured),
+or an internal error: an exception from any part (the reference, the
+controller, a driver, the recorder, a background task) is caught, named by the
+part it came from, recorded as a failsafe, and ends in the same smooth stop
+(exit code 4). While the pose is older than ``failsafe.pose_hold_s`` the
+commands ramp toward zero within the limits instead of being computed from a
+pose that no longer moves.
 A pilot takeover (the autopilot left GUIDED) is the one exception: the daemon
 stops commanding at once and leaves the vehicle to the pilot.
 
@@ -45,7 +51,7 @@ from service.tracking.metrics import Metrics, MetricsAccumulator
 from service.tracking.paths import Reference, WaypointPath
 from service.tracking.telemetry import TrackerStep
 from service.tracking.tracker import Tracker
-from service.tracking.types import DriveCommand, NonFiniteInputError, Pose2D, PoseSample, Twist2D
+from service.tracking.types import DriveCommand, Pose2D, PoseSample, Twist2D
 
 log = logging.getLogger("neurotrack.runtime")
 
@@ -62,6 +68,57 @@ class State(enum.Enum):
 EXIT_OK = 0
 EXIT_FAILSAFE = 1
 EXIT_STARTUP = 3
+EXIT_INTERNAL = 4
+
+
+def part_of(exc: BaseException, default: str) -> str:
+    """Which part of the daemon raised ``exc``: from the innermost project frame of its traceback."""
+    part = default
+    tb = exc.__traceback__
+    while tb is not None:
+        filename = tb.tb_frame.f_code.co_filename.replace("\\", "/")
+        if "/service/tracking/paths" in filename:
+            part = "the reference"
+        elif "/service/tracking/" in filename:
+            part = "the controller"
+        elif "/drivers/" in filename:
+            part = f"the driver {filename.rsplit('/drivers/', 1)[1].removesuffix('.py')}"
+        elif "/service/recording/" in filename:
+            part = "the recorder"
+        tb = tb.tb_next
+    return part
+
+
+def describe_exception(exc: BaseException, default: str) -> str:
+    return f"internal error in {part_of(exc, default)}: {type(exc).__name__}: {exc}"
+
+
+class _GuardedTelemetry:
+    """The loop's sink, never raising into the loop: the first exception is kept as the
+    internal error that stops the run (a broken recorder must not leave the wheels turning)."""
+
+    def __init__(self, inner: Telemetry, on_error: Callable[[str], None]) -> None:
+        self.inner = inner
+        self._on_error = on_error
+
+    def write(self, topic: str, message: dict[str, Any], log_time_ns: int | None = None) -> None:
+        try:
+            self.inner.write(topic, message, log_time_ns)
+        except Exception as exc:
+            self._on_error(describe_exception(exc, "the recorder"))
+
+    def write_step(self, step: TrackerStep) -> None:
+        try:
+            self.inner.write_step(step)
+        except Exception as exc:
+            self._on_error(describe_exception(exc, "the recorder"))
+
+    @property
+    def failed(self) -> object | None:
+        try:
+            return self.inner.failed
+        except Exception as exc:
+            return describe_exception(exc, "the recorder")
 
 
 @dataclass
@@ -80,6 +137,10 @@ class StartupError(Exception):
     """Devices or a first pose did not appear in time, or arming failed."""
 
 
+class InternalError(Exception):
+    """An exception from a part of the daemon (already described) before tracking began."""
+
+
 #: Builds the reference once the links run (a mission needs the autopilot);
 #: given the rover's first pose.
 ReferenceFactory = Callable[[Pose2D], Awaitable[Reference]]
@@ -93,7 +154,9 @@ class ControlLoop:
         self.pose_source = pose_source
         self.actuator = actuator
         self.reference_factory = reference_factory
-        self.telemetry: Telemetry = telemetry or NoTelemetry()
+        #: The first internal error (an exception from any part), which stops the run.
+        self.internal_error: str | None = None
+        self.telemetry: Telemetry = _GuardedTelemetry(telemetry or NoTelemetry(), self.report_internal_error)
         self.notifier = notifier or SystemdNotifier({})
         self.clock = clock
         self.limits: RoverLimits = config.rover.rover_limits()
@@ -118,6 +181,13 @@ class ControlLoop:
             log.info("stop requested: %s", reason)
             self.stop_requested = reason
 
+    def report_internal_error(self, cause: str) -> None:
+        """Record an exception from a part of the daemon; the loop stops smoothly on it.
+        Called by the guarded sinks and the background tasks; never raises."""
+        if self.internal_error is None:
+            self.internal_error = cause
+            log.error("%s", cause)
+
     async def run(self) -> RunSummary:
         """The whole run: wait, arm, track, stop, idle. Returns its summary."""
         try:
@@ -125,6 +195,14 @@ class ControlLoop:
         except StartupError as exc:
             self._finish(EXIT_STARTUP, str(exc))
             log.error("start-up failed: %s", exc)
+        except InternalError as exc:
+            self._record_failsafe(str(exc))
+            self._finish(EXIT_INTERNAL, str(exc))
+        except Exception as exc:  # a part failed outside tracking: still a smooth stop below
+            log.error("run failed", exc_info=True)
+            cause = describe_exception(exc, "the runtime")
+            self._record_failsafe(cause)
+            self._finish(EXIT_INTERNAL, cause)
         finally:
             await self._safe_stop()
             self.summary.cycles, self.summary.overruns = self.schedule.cycles, self.schedule.overruns
@@ -134,7 +212,7 @@ class ControlLoop:
 
     async def _run(self) -> None:
         self._transition(State.WAITING, "starting")
-        self.notifier.ready("waiting for devices")
+        self.notifier.status("waiting for devices")
         startup_deadline = self.clock() + self.config.failsafe.startup_timeout_s
         await self._await_ticking(self.actuator.wait_available(), startup_deadline, "the actuator to be available")
         if self.stop_requested:
@@ -144,6 +222,8 @@ class ControlLoop:
             return self._finish(EXIT_OK, self.stop_requested or "stopped")
         log.info("first pose (%.3f, %.3f, %.3f) from %s", first.pose.x_m, first.pose.y_m, first.pose.theta_rad,
                  first.source or self.pose_source.name)
+        # READY only now: the devices answered and the pose source gave a pose.
+        self.notifier.ready(f"devices answered: {self.actuator.describe()}; pose from {self.pose_source.name}")
         reference = await self._await_ticking(self.reference_factory(first.pose), startup_deadline, "the path")
         while True:
             ended = await self._arm_and_track(reference)
@@ -174,7 +254,7 @@ class ControlLoop:
         tracker.last_command = self._last_command
         self._transition(State.TRACKING, f"armed; tracking a {reference.kind} reference")
         ending = await self._track(tracker)
-        if ending.kind in ("failsafe", "takeover"):
+        if ending.kind in ("failsafe", "takeover", "internal"):
             self._record_failsafe(ending.cause)
         if ending.kind == "takeover":
             # Someone else has control: no ramp, no disarm, no mode change on their behalf.
@@ -198,15 +278,31 @@ class ControlLoop:
         self.schedule.restart(t0)
         while True:
             now = await self.schedule.wait_for_deadline()
-            sample = self.pose_source.latest()
-            failure = self.failsafes.check(now, sample)
+            try:
+                sample = self.pose_source.latest()
+                failure = self.failsafes.check(now, sample)
+            except Exception as exc:
+                log.error("failsafe checks failed", exc_info=True)
+                return Ending(describe_exception(exc, "the failsafe checks"), "internal")
             if failure is not None:
                 return failure
+            if self.internal_error is not None:
+                return Ending(self.internal_error, "internal")
             assert sample is not None
+            if self.failsafes.pose_held(now, sample):
+                # No new pose: never compute a command from a frozen one; ramp toward zero.
+                target = ramp_down(self._last_command, now - self._last_command_s, self.limits)
+                self._send(target.v_mps, target.w_radps, now)
+                tracker.last_command = target
+                continue
+            pose = sample.pose
+            if not all(math.isfinite(v) for v in (pose.x_m, pose.y_m, pose.theta_rad, sample.measured_monotonic_s)):
+                return Ending(f"bad pose from {self.pose_source.name}: not finite: {pose}", "failsafe")
             try:
                 step = tracker.step(now - t0, sample.pose, sample.measured_monotonic_s)
-            except (NonFiniteInputError, ValueError) as exc:
-                return Ending(f"bad pose from {self.pose_source.name}: {exc}", "failsafe")
+            except Exception as exc:  # the pose is finite: the reference or the controller failed
+                log.error("tracker step failed", exc_info=True)
+                return Ending(describe_exception(exc, "the tracker"), "internal")
             self._send(step.v_c_mps, step.w_c_radps, now)
             self.telemetry.write_step(step)
             self._record_feedback()
@@ -233,6 +329,15 @@ class ControlLoop:
         self._transition(State.STOPPING, cause)
         started = self.clock()
         self.schedule.restart(started)
+        await self._ramp_to_zero(started)
+        self._send(0.0, 0.0, self.clock())
+        await self._disarm()
+        self._transition(State.IDLE, f"stopped: {cause}")
+        exit_code = {"failsafe": EXIT_FAILSAFE, "internal": EXIT_INTERNAL}.get(ending.kind, EXIT_OK)
+        self._finish(exit_code, cause)
+
+    async def _ramp_to_zero(self, started: float) -> None:
+        """Commands from the last one to zero within the acceleration limits, one per cycle."""
         while self._last_command != Twist2D(0.0, 0.0):
             now = await self.schedule.wait_for_deadline()
             if now - started > self.config.failsafe.stop_timeout_s:
@@ -240,11 +345,8 @@ class ControlLoop:
                 break
             target = ramp_down(self._last_command, now - self._last_command_s, self.limits)
             self._send(target.v_mps, target.w_radps, now)
-            self._record_feedback()
-        self._send(0.0, 0.0, self.clock())
-        await self._disarm()
-        self._transition(State.IDLE, f"stopped: {cause}")
-        self._finish(EXIT_FAILSAFE if ending.kind == "failsafe" else EXIT_OK, cause)
+            with contextlib.suppress(Exception):
+                self._record_feedback()
 
     # --- pieces -----------------------------------------------------------------------
 
@@ -259,13 +361,25 @@ class ControlLoop:
                     return task.result()
                 if self.stop_requested:
                     return None
+                if self.internal_error is not None:
+                    raise InternalError(self.internal_error)
                 if self.clock() > deadline_s:
-                    raise StartupError(f"timed out waiting for {what}")
+                    raise StartupError(f"timed out waiting for {what}: {self._awaited(what)}")
         finally:
             if not task.done():
                 task.cancel()
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await task
+
+    def _awaited(self, what: str) -> str:
+        """What exactly was awaited, for a start-up error: the devices by channel and id."""
+        try:
+            if "pose" in what:
+                fault = self.pose_source.fault()
+                return f"{self.pose_source.describe()}" + (f"; {fault.cause}" if fault else "")
+            return self.actuator.describe()
+        except Exception as exc:
+            return describe_exception(exc, "a driver")
 
     async def _first_pose(self) -> PoseSample:
         while True:
@@ -284,7 +398,12 @@ class ControlLoop:
         twist = Twist2D(v_mps, w_radps)
         wheels = wheel_speeds_from_twist(v_mps, w_radps, self.config.rover.wheel_radius_m,
                                          self.config.rover.track_width_m)
-        self.actuator.send(DriveCommand(twist, wheels))
+        try:
+            self.actuator.send(DriveCommand(twist, wheels))
+        except Exception as exc:  # the loop goes on to stop smoothly; the ramp keeps being sent
+            if self.internal_error is None:
+                log.error("sending to %s failed", self.actuator.name, exc_info=True)
+            self.report_internal_error(describe_exception(exc, f"the actuator {self.actuator.name}"))
         self._last_command = twist
         self._last_command_s = now
         self.telemetry.write("/wheels/command", {
@@ -307,10 +426,15 @@ class ControlLoop:
             log.error("disarming %s did not complete: %s", self.actuator.name, exc)
 
     async def _safe_stop(self) -> None:
-        """Whatever ended the run (even cancellation): zero to the wheels, then disarm."""
+        """Whatever ended the run (even cancellation): ramp to zero within the limits, then disarm."""
         if not self._armed:
             return
-        log.warning("run ended while armed (%s): sending zero and disarming", self.summary.ended_by or "cancelled")
+        log.warning("run ended while armed (%s): stopping and disarming", self.summary.ended_by or "cancelled")
+        with contextlib.suppress(Exception):
+            if self._last_command != Twist2D(0.0, 0.0):
+                started = self.clock()
+                self.schedule.restart(started)
+                await asyncio.shield(self._ramp_to_zero(started))
         with contextlib.suppress(Exception):
             self._send(0.0, 0.0, self.clock())
         await asyncio.shield(self._disarm())
@@ -353,8 +477,19 @@ async def run_until_done(loop: ControlLoop, background: list[Coroutine[Any, Any,
     A background task that fails cancels the loop, whose ``finally`` still stops
     the wheels."""
     summary: RunSummary | None = None
+
+    async def guarded(coroutine: Coroutine[Any, Any, None]) -> None:
+        # A background task that fails is an internal error the loop stops smoothly on,
+        # not a cancellation of the loop (which could only send zero at once).
+        name = getattr(coroutine, "__qualname__", "background")
+        try:
+            await coroutine
+        except Exception as exc:
+            log.error("background task %s failed", name, exc_info=True)
+            loop.report_internal_error(describe_exception(exc, f"the task {name}"))
+
     async with asyncio.TaskGroup() as group:
-        tasks = [group.create_task(coroutine) for coroutine in background]
+        tasks = [group.create_task(guarded(coroutine)) for coroutine in background]
         summary = await loop.run()
         for task in tasks:
             task.cancel()

@@ -134,7 +134,8 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None, *,
 
         can_link = links["can"]
         assert isinstance(can_link, OdriveCanLink)
-        actuator = OdriveWheels(can_link, arm_timeout_s=config.can.arm_timeout_s)
+        actuator = OdriveWheels(can_link, arm_timeout_s=config.can.arm_timeout_s,
+                                max_receive_lag_s=config.can.max_receive_lag_s)
     else:
         from drivers.ardupilot import GuidedVelocity
 

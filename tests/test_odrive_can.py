@@ -608,31 +608,30 @@ def test_receive_filters_pass_exactly_the_ids_the_link_uses() -> None:
         receiver.shutdown()
 
 
-def test_a_rebooted_axis_is_a_fault_and_odometry_takes_its_new_count_without_jumping() -> None:
+def test_a_rebooted_axis_is_a_fault_and_odometry_declares_the_pose_lost_instead_of_re_basing() -> None:
     async def scenario() -> None:
         async with rig(heartbeat_timeout_s=1.0) as r:
             await armed(r)
             await drive(r.wheels, 3.0, 3.0, 0.3)
             r.rover.faults.inject_reboot("left", boot_s=0.6)
             deadline = time.monotonic() + GUARD_S
-            while (r.link.counters()["odometry_rebaselines"] == 0 or r.wheels.fault() is None) \
-                    and time.monotonic() < deadline:
+            while (r.odometry.fault() is None or r.wheels.fault() is None) and time.monotonic() < deadline:
                 r.wheels.send(DriveCommand(Twist2D(0.0, 0.0), WheelSpeeds(3.0, 3.0)))
                 await asyncio.sleep(0.02)
             fault = r.wheels.fault()
             assert fault is not None and "node 2 (left) left closed-loop control" in fault.cause
-            assert r.link.counters()["odometry_rebaselines"] == 1
+            lost = r.odometry.fault()
+            assert lost is not None and "pose lost" in lost.cause and "left wheel" in lost.cause, lost
+            assert r.link.counters()["odometry_lost"] == 1
+            assert r.link.counters()["odometry_rebaselines"] == 0
             left_pos_rad = r.link.axis("left").wheel_pos_rad
             assert left_pos_rad is not None and abs(left_pos_rad) < 0.1  # the count restarted at 0
+            frozen = r.odometry.latest()
             await r.wheels.disarm()
-            await wait_until(lambda: r.rover.plant.wheel_speeds == WheelSpeeds(0.0, 0.0), "plant stopped")
             stamp = r.link.counters()["encoder_estimates"]
             await wait_until(lambda: r.link.counters()["encoder_estimates"] >= stamp + 4, "fresh estimates")
-            sample, truth = r.odometry.latest(), r.rover.plant.pose
-            assert sample is not None
-            assert truth.theta_rad < -0.05  # the right wheel kept going while the left one rebooted
-            assert sample.pose.x_m == pytest.approx(truth.x_m, abs=5e-3)
-            assert sample.pose.y_m == pytest.approx(truth.y_m, abs=5e-3)
-            assert sample.pose.theta_rad == pytest.approx(truth.theta_rad, abs=5e-3)
+            # Lost stays lost: the pose neither jumps by the new count nor moves on from it.
+            assert r.odometry.latest() == frozen
+            assert r.odometry.fault() is not None
 
     run(scenario())

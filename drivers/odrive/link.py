@@ -23,12 +23,22 @@ clock for socketcan and virtual); it is converted to the monotonic clock with
 an offset measured at open (and re-measured every few seconds, or when a frame
 time looks implausible, so that an NTP step or slew does not shift liveness).
 Odometry and liveness use these frame times, not the time of processing.
+
+Link truth: a send that fails for another reason than a full buffer, a receive
+error (SocketCAN reports ``ENETDOWN`` when the interface goes down), or an
+interface whose ``operstate`` says ``down`` marks the link down, with the wall
+time it went down (:attr:`OdriveCanLink.down`); it is up again only once a send
+succeeds and a frame is received. The receive lag, from a frame's kernel
+timestamp to its handling here, is measured for every frame (``lag_s`` on the
+``/can/rx`` tap), averaged per half second (:attr:`OdriveCanLink.receive_lag_s`),
+and its largest value counted in ``rx_lag_max_ms``.
 """
 
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import errno
 import logging
 import math
@@ -84,7 +94,17 @@ COUNTER_NAMES: tuple[str, ...] = (
     "commands_while_disarmed",
     "odometry_jumps",
     "odometry_rebaselines",
+    "odometry_lost",
+    "link_down",
+    "rx_lag_max_ms",
 )
+
+#: The receive lag is averaged over windows this long.
+RECEIVE_LAG_WINDOW_S = 0.5
+#: Consecutive failed sends (other than a full buffer) that mark the link down.
+TX_FAILURES_DOWN = 3
+#: ``/sys/class/net/<channel>/operstate`` is read at most this often (socketcan only).
+OPERSTATE_INTERVAL_S = 0.2
 
 
 @dataclass(frozen=True, slots=True)
@@ -262,6 +282,18 @@ class OdriveCanLink(Link):
         self._opened_monotonic_s: float | None = None
         self._bus_off = False
         self._receive_failed: str | None = None
+        self._reader_fd: int | None = None
+        #: Link truth: why and since when (wall clock, monotonic) the link is down.
+        self._down: tuple[str, float, float] | None = None
+        self._tx_failures_in_row = 0
+        self._rx_since_down = False
+        self._operstate_checked_s = -math.inf
+        #: The receive lag: the current window and the mean of the last complete one.
+        self._lag_window_start_s: float | None = None
+        self._lag_window_sum_s = 0.0
+        self._lag_window_count = 0
+        self._receive_lag_s: float | None = None
+        self._last_lag_s = 0.0
 
     # ----------------------------------------------------------------- setup
     @property
@@ -314,9 +346,15 @@ class OdriveCanLink(Link):
         loop = asyncio.get_running_loop()
         self._reader = can.AsyncBufferedReader()
         self._notifier_threaded = not _has_fileno(bus)
-        self._notifier = can.Notifier(
-            bus, [self._reader, _NotifierErrorListener(self._on_receive_error)], timeout=0.1, loop=loop
-        )
+        if self._notifier_threaded:
+            self._notifier = can.Notifier(
+                bus, [self._reader, _NotifierErrorListener(self._on_receive_error)], timeout=0.1, loop=loop
+            )
+        else:
+            # Our own reader on the socket rather than python-can's: its reader lets a receive
+            # error (ENETDOWN when the interface goes down) escape to the event loop unseen.
+            self._reader_fd = int(bus.fileno())
+            loop.add_reader(self._reader_fd, self._on_readable)
         logger.info(
             "CAN %s/%s open: left node %d (direction %+d), right node %d (direction %+d), gear %.4g",
             self.interface,
@@ -330,6 +368,10 @@ class OdriveCanLink(Link):
 
     async def close(self) -> None:
         notifier, bus = self._notifier, self._bus
+        if self._reader_fd is not None:
+            with contextlib.suppress(Exception):
+                asyncio.get_running_loop().remove_reader(self._reader_fd)
+            self._reader_fd = None
         self._notifier = None
         self._bus = None
         self._reader = None
@@ -388,6 +430,47 @@ class OdriveCanLink(Link):
     def bus_off(self) -> bool:
         """Set by a bus-off error frame; cleared by a restart or any valid frame from our axes."""
         return self._bus_off
+
+    @property
+    def down(self) -> str | None:
+        """Why the link is down and since when ("CAN vcan0 is down since 12:00:01.234 (2.1 s): ..."), or None."""
+        self._check_operstate()
+        if self._down is None:
+            return None
+        cause, wall_s, mono_s = self._down
+        since = time.strftime("%H:%M:%S", time.localtime(wall_s)) + f".{int(wall_s % 1 * 1000):03d}"
+        return f"CAN {self.channel} is down since {since} ({time.monotonic() - mono_s:.2f} s): {cause}"
+
+    @property
+    def receive_lag_s(self) -> float | None:
+        """Mean receive lag (kernel timestamp to handling) over the last complete window, None before one."""
+        return self._receive_lag_s
+
+    def _mark_down(self, cause: str) -> None:
+        if self._down is None:
+            self._down = (cause, time.time(), time.monotonic())
+            self._counters["link_down"] += 1
+            self._rx_since_down = False
+            logger.error("CAN %s/%s: link down: %s", self.interface, self.channel, cause)
+
+    def _maybe_up(self) -> None:
+        if self._down is not None and self._rx_since_down and self._tx_failures_in_row == 0:
+            logger.warning("CAN %s/%s: link up again after: %s", self.interface, self.channel, self._down[0])
+            self._down = None
+
+    def _check_operstate(self) -> None:
+        if self.interface != "socketcan" or self._bus is None:
+            return
+        now = time.monotonic()
+        if now - self._operstate_checked_s < OPERSTATE_INTERVAL_S:
+            return
+        self._operstate_checked_s = now
+        try:  # sysfs: answered from memory, it does not block
+            state = Path(f"/sys/class/net/{self.channel}/operstate").read_text().strip()
+        except OSError:
+            return
+        if state == "down":
+            self._mark_down("the interface's operstate is down")
 
     @property
     def receive_failed(self) -> str | None:
@@ -493,23 +576,47 @@ class OdriveCanLink(Link):
                 self._log.log("tx-full", logging.WARNING, "CAN %s: transmit buffer full, frame dropped: %s",
                               self.channel, exc)
             else:
-                self._counters["tx_error"] += 1
-                self._log.log("tx-error", logging.ERROR, "CAN %s: send failed: %s", self.channel, exc)
+                self._on_send_failed(exc)
             return False
         except (can.CanError, OSError) as exc:
-            self._counters["tx_error"] += 1
-            self._log.log("tx-error", logging.ERROR, "CAN %s: send failed: %s", self.channel, exc)
+            self._on_send_failed(exc)
             return False
         self._counters["tx"] += 1
+        self._tx_failures_in_row = 0
+        self._maybe_up()
         if self._tap is not None:
             self._emit_tap("/can/tx", msg, time.monotonic(), name, signals)
         return True
 
+    def _on_send_failed(self, exc: Exception) -> None:
+        self._counters["tx_error"] += 1
+        self._tx_failures_in_row += 1
+        self._log.log("tx-error", logging.ERROR, "CAN %s: send failed: %s", self.channel, exc)
+        if self._tx_failures_in_row >= TX_FAILURES_DOWN:
+            self._mark_down(f"{self._tx_failures_in_row} sends in a row failed: {exc}")
+
     # -------------------------------------------------------------- receive
     def _on_receive_error(self, exc: Exception) -> None:
+        """The receive thread died (python-can's notifier stops on an error)."""
         self._counters["rx_errors"] += 1
         self._receive_failed = f"{type(exc).__name__}: {exc}"
+        self._mark_down(f"receiving failed: {exc}")
         logger.error("CAN %s/%s: receiving failed and stopped: %s", self.interface, self.channel, exc)
+
+    def _on_readable(self) -> None:
+        """The socket has a frame (or an error): receive it without blocking."""
+        bus, reader = self._bus, self._reader
+        if bus is None or reader is None:
+            return
+        try:
+            msg = bus.recv(0)
+        except (can.CanError, OSError) as exc:
+            self._counters["rx_errors"] += 1
+            self._mark_down(f"receive failed: {exc}")
+            self._log.log("rx-error", logging.ERROR, "CAN %s: receive failed: %s", self.channel, exc)
+            return
+        if msg is not None:
+            reader.on_message_received(msg)
 
     def _measure_clock_offset(self) -> None:
         """Offset from the wall clock (frame timestamps) to the monotonic clock."""
@@ -533,6 +640,7 @@ class OdriveCanLink(Link):
         if now - self._clock_measured_monotonic_s > 10.0:
             self._measure_clock_offset()
         t = float(stamp) + self._clock_offset_s
+        self._last_lag_s = max(0.0, now - t)
         if abs(t - now) > 0.25:
             # Either a backlog (then the offset is right) or a wall-clock step.
             previous = self._clock_offset_s
@@ -543,11 +651,27 @@ class OdriveCanLink(Link):
                               "CAN: wall clock moved by %.3f s against the monotonic clock; offset re-measured",
                               previous - self._clock_offset_s)
             t = float(stamp) + self._clock_offset_s
+            self._last_lag_s = max(0.0, now - t)
         return min(t, now)
 
+    def _measure_lag(self, now: float) -> None:
+        lag_s = self._last_lag_s
+        self._counters["rx_lag_max_ms"] = max(self._counters["rx_lag_max_ms"], round(lag_s * 1000.0))
+        if self._lag_window_start_s is None:
+            self._lag_window_start_s = now
+        self._lag_window_sum_s += lag_s
+        self._lag_window_count += 1
+        if now - self._lag_window_start_s >= RECEIVE_LAG_WINDOW_S:
+            self._receive_lag_s = self._lag_window_sum_s / self._lag_window_count
+            self._lag_window_start_s, self._lag_window_sum_s, self._lag_window_count = now, 0.0, 0
+
     def _dispatch(self, msg: can.Message) -> None:
+        self._last_lag_s = 0.0
         t = self._frame_time(msg)
+        self._measure_lag(time.monotonic())
         self._counters["rx"] += 1
+        self._rx_since_down = True
+        self._maybe_up()
         if msg.is_error_frame:
             self._on_error_frame(msg, t)
             return
@@ -683,6 +807,7 @@ class OdriveCanLink(Link):
             return
         record: dict[str, Any] = {
             "t_monotonic_s": t,
+            **({"lag_s": self._last_lag_s} if topic == "/can/rx" else {}),
             "arbitration_id": int(msg.arbitration_id),
             "dlc": int(msg.dlc),
             "data_hex": bytes(msg.data).hex(),

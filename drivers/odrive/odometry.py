@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import math
 
-from drivers.interfaces import PoseSource
+from drivers.interfaces import Fault, PoseSource
 from drivers.odrive.link import OdriveCanLink, RateLimitedLog
 from drivers.odrive.protocol import SIDES
 from service.tracking.kinematics import integrate_arc, twist_from_wheel_speeds
@@ -33,19 +33,18 @@ class WheelOdometry(PoseSource):
     frame's receive time; the twist comes from the velocity estimates.
 
     A position step larger than ``max_wheel_speed_radps`` allows in the time
-    between two frames (plus ``jump_tolerance_rad``) is counted and ignored;
-    after ``rebaseline_after`` such steps in a row (an encoder that really
-    restarted from another count, e.g. a rebooted axis) the new position is
-    taken as the new reference without moving the pose. The time between two
-    frames is taken as at least ``min_jump_interval_s``: adapters that deliver
-    frames in batches (USB, serial) stamp them closer together than they were
-    measured.
+    between two frames (plus ``jump_tolerance_rad``) is counted and ignored.
+    The time between two frames is taken as at least ``min_jump_interval_s``:
+    adapters that deliver frames in batches (USB, serial) stamp them closer
+    together than they were measured.
 
-    After a gap of more than ``max_estimate_gap_s`` without estimates from a
-    wheel, its next estimate is also taken as a new reference: what the wheel
-    did in the gap is unknown, and a gap is what a rebooting axis looks like
-    (its position count restarts at 0). A gap that long is a heartbeat fault
-    already, so the daemon has stopped tracking by then.
+    The pose is never silently re-based. After ``rebaseline_after`` such steps
+    in a row (an encoder that restarted from another count, e.g. a rebooted
+    axis), or a gap of more than ``max_estimate_gap_s`` without estimates from a
+    wheel (an outage of the bus: what the wheel did meanwhile is unknown), the
+    pose is declared *lost*: :meth:`fault` says why from then on, the pose stops
+    moving, and the daemon stops. There is no re-localisation: a new run starts
+    from the configured initial pose.
     """
 
     name = "wheel_odometry"
@@ -80,7 +79,21 @@ class WheelOdometry(PoseSource):
         self._pose: Pose2D | None = None
         self._sample: PoseSample | None = None
         self._log = RateLimitedLog()
+        #: Why the pose is lost, once it is (latched for the rest of the run).
+        self._lost: str | None = None
         link.add_estimate_listener(self._on_estimate)
+
+    def describe(self) -> str:
+        return f"wheel odometry from the ODrive encoder estimates on CAN {self._link.channel}"
+
+    def fault(self) -> Fault | None:
+        return None if self._lost is None else Fault(self._lost)
+
+    def _lose(self, cause: str) -> None:
+        if self._lost is None:
+            self._lost = f"pose lost: {cause}; odometry does not re-base on its own"
+            self._link.count_event("odometry_lost")
+            logger.error("odometry: %s", self._lost)
 
     def latest(self) -> PoseSample | None:
         return self._sample
@@ -90,13 +103,14 @@ class WheelOdometry(PoseSource):
         if not (math.isfinite(pos_rad) and math.isfinite(vel_radps)):
             self._link.count_event("nonfinite")
             return
+        if self._lost is not None:
+            return
         if track.pos_rad is not None and t_s - track.t_s > self._max_estimate_gap_s:
-            self._link.count_event("odometry_rebaselines")
-            logger.warning("odometry: no %s wheel estimate for %.2f s; its position %.3f rad is the new reference "
-                           "(the pose does not move by the %.3f rad change)", side, t_s - track.t_s, pos_rad,
-                           pos_rad - track.pos_rad)
-            track.used_pos_rad += pos_rad - track.pos_rad
-        elif track.pos_rad is not None:
+            self._lose(f"no {side} wheel estimate for {t_s - track.t_s:.2f} s (limit {self._max_estimate_gap_s:.2f} s)"
+                       f", then its position moved {pos_rad - track.pos_rad:.3f} rad: what the wheel did in the gap "
+                       "is unknown")
+            return
+        if track.pos_rad is not None:
             dt_s = max(self._min_jump_interval_s, t_s - track.t_s)
             allowed_rad = 1.5 * self._max_wheel_speed_radps * dt_s + self._jump_tolerance_rad
             step_rad = pos_rad - track.pos_rad
@@ -108,11 +122,9 @@ class WheelOdometry(PoseSource):
                                   "odometry: %s wheel jumped %.3f rad in %.4f s (at most %.3f possible); ignored",
                                   side, step_rad, dt_s, allowed_rad)
                     return
-                self._link.count_event("odometry_rebaselines")
-                logger.warning("odometry: %s wheel position moved %.3f rad for %d frames in a row; "
-                               "taking it as the new reference (the pose does not move by it)",
-                               side, step_rad, track.reject_streak)
-                track.used_pos_rad += step_rad
+                self._lose(f"{side} wheel position jumped {step_rad:.3f} rad for {track.reject_streak} frames in "
+                           "a row (a rebooted axis restarts its count)")
+                return
         track.reject_streak = 0
         track.pos_rad = pos_rad
         track.vel_radps = vel_radps

@@ -29,18 +29,21 @@ class OdriveWheels(Actuator):
     """The two wheel axes as the rover's actuator.
 
     ``arm_timeout_s`` bounds :meth:`arm` (errors cleared, then closed-loop
-    control confirmed by the heartbeats of both axes).
+    control confirmed by the heartbeats of both axes). A mean receive lag above
+    ``max_receive_lag_s`` is a fault: the daemon would act on a picture of the
+    axes that is that old.
     """
 
     name = "odrive_wheels"
 
     def __init__(self, link: OdriveCanLink, *, arm_timeout_s: float = 2.0,
-                 disarm_confirm_timeout_s: float = 0.5) -> None:
+                 disarm_confirm_timeout_s: float = 0.5, max_receive_lag_s: float = math.inf) -> None:
         if not arm_timeout_s > 0.0:
             raise ValueError(f"arm_timeout_s must be > 0, got {arm_timeout_s!r}")
         self._link = link
         self._arm_timeout_s = arm_timeout_s
         self._disarm_confirm_timeout_s = disarm_confirm_timeout_s
+        self._max_receive_lag_s = max_receive_lag_s
         self._armed = False
         #: Heartbeat counts at arming: later heartbeats must still say closed loop.
         self._armed_counts: dict[str, int] = {}
@@ -59,6 +62,18 @@ class OdriveWheels(Actuator):
         if not all(link.axis_alive(side) for side in SIDES):
             raise DriverOperationError(f"{link.name}: link closed while waiting for the axes")
         logger.info("both ODrive axes heard: %s", ", ".join(self._describe(side) for side in SIDES))
+
+    def describe(self) -> str:
+        link = self._link
+        heard = []
+        for side in SIDES:
+            axis = link.axis(side)
+            heard.append(f"{side} node {axis.node_id} " + (f"heard ({axis.heartbeat_count} heartbeats, "
+                         f"{'alive' if link.axis_alive(side) else 'silent now'})" if axis.heartbeat_count
+                         else "never heard"))
+        text = f"ODrive axes on CAN {link.interface}/{link.channel}: " + ", ".join(heard)
+        down = link.down
+        return text + (f"; {down}" if down else "")
 
     def _describe(self, side: str) -> str:
         axis = self._link.axis(side)
@@ -226,8 +241,16 @@ class OdriveWheels(Actuator):
     def fault(self) -> Fault | None:
         link = self._link
         now = time.monotonic()
+        down = link.down
+        if down is not None:
+            return Fault(down)
         if link.receive_failed is not None:
             return Fault(f"CAN {link.channel}: receiving stopped: {link.receive_failed}")
+        lag_s = link.receive_lag_s
+        if lag_s is not None and lag_s > self._max_receive_lag_s:
+            return Fault(f"CAN {link.channel}: the receive path is {lag_s:.3f} s behind the wire (mean over "
+                         f"the last half second; limit {self._max_receive_lag_s:.3f} s): frames arrive faster "
+                         "than they are handled")
         if link.bus_off:
             return Fault(f"CAN {link.channel}: controller is bus-off")
         opened = link.opened_monotonic_s
