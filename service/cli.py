@@ -223,12 +223,18 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
         notifier.stopping()
         counters = {name: dict(link.counters()) for name, link in zip(
             (getattr(link, "name", "link") for link in assembly.links), assembly.links, strict=True)}
+        lag_max_ms = max((values.get("rx_lag_max_ms", 0) for values in counters.values()), default=None)
+        receive_lag = {} if lag_max_ms is None or not any("rx_lag_max_ms" in v for v in counters.values()) else {
+            "receive_lag_max_s": lag_max_ms / 1000.0, "receive_lag_limit_s": config.can.max_receive_lag_s}
         if recorder is not None:
             recorder.write("/summary", {"ended_by": summary.ended_by, "exit_code": summary.exit_code,
                                         "failsafes": summary.failsafes, "overruns": summary.overruns,
-                                        "cycles": summary.cycles, "counters": counters,
+                                        "cycles": summary.cycles, "counters": counters, **receive_lag,
                                         **(summary.metrics or {})})
     _print_run_summary(summary, counters, recorder)
+    if receive_lag:
+        print(f"  CAN receive lag (kernel timestamp to handling): max {lag_max_ms} ms, "
+              f"limit {config.can.max_receive_lag_s * 1000:.0f} ms (mean over half a second)")
     return summary
 
 

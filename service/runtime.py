@@ -280,6 +280,10 @@ class ControlLoop:
             now = await self.schedule.wait_for_deadline()
             try:
                 sample = self.pose_source.latest()
+            except Exception as exc:
+                log.error("the pose source failed", exc_info=True)
+                return Ending(describe_exception(exc, f"the pose source {self.pose_source.name}"), "internal")
+            try:
                 failure = self.failsafes.check(now, sample)
             except Exception as exc:
                 log.error("failsafe checks failed", exc_info=True)

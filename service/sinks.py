@@ -33,18 +33,31 @@ class NoTelemetry:
 
 
 class TeeTelemetry:
-    """Sends every record to several sinks (the recorder, and a test's observer)."""
+    """Sends every record to several sinks (the recorder, and a test's observer). A sink that
+    raises does not keep the record from the others; the first exception is raised after."""
 
     def __init__(self, *sinks: Telemetry) -> None:
         self.sinks = sinks
 
     def write(self, topic: str, message: dict[str, Any], log_time_ns: int | None = None) -> None:
+        error: Exception | None = None
         for sink in self.sinks:
-            sink.write(topic, message, log_time_ns)
+            try:
+                sink.write(topic, message, log_time_ns)
+            except Exception as exc:
+                error = error or exc
+        if error is not None:
+            raise error
 
     def write_step(self, step: TrackerStep) -> None:
+        error: Exception | None = None
         for sink in self.sinks:
-            sink.write_step(step)
+            try:
+                sink.write_step(step)
+            except Exception as exc:
+                error = error or exc
+        if error is not None:
+            raise error
 
     @property
     def failed(self) -> object | None:

@@ -471,6 +471,10 @@ def print_review(result: Review, out: IO[str]) -> None:
         w(f"recorder: {dropped} message(s) dropped\n")
     if run.errors_logged:
         w(f"errors logged: {len(run.errors_logged)} (first: {run.errors_logged[0]})\n")
+    for summary in run.summaries:
+        if "receive_lag_max_s" in summary:
+            w(f"CAN receive lag (kernel timestamp to handling): max {summary['receive_lag_max_s'] * 1000:.0f} ms, "
+              f"limit {summary.get('receive_lag_limit_s', float('nan')) * 1000:.0f} ms\n")
     w(f"state transitions: {len(run.states)}\n")
     for event in run.states:
         w(f"  t={event.t_monotonic_s:.3f} s  {event.from_state} -> {event.to_state}  {event.reason}\n")
