@@ -2,7 +2,8 @@
 
 Needs a kernel with vcan: ``tests/vcan/run_in_vm.sh`` boots one under QEMU and runs
 ``pytest -m vcan tests/vcan`` inside it. Python in that guest is several times slower
-than on a host, so the timeouts here are only guards; every check is about behaviour.
+than on a host, so the timeouts here are only guards, scaled from the guest's measured
+speed (tests/vcan/pace.py); every check is about behaviour.
 """
 
 from __future__ import annotations
@@ -22,11 +23,11 @@ import pytest
 
 from drivers.odrive import AxisConfig, AxisState, OdriveCanLink, OdriveWheels, WheelOdometry
 from service.tracking.types import DriveCommand, Pose2D, Twist2D, WheelSpeeds
+from tests.vcan.pace import guard_s, liveness_s
 
 REPO = Path(__file__).resolve().parents[2]
 DBC_PATH = REPO / "config" / "odrive_cansimple.dbc"
 CHANNEL = "vcan0"
-GUARD_S = 60.0
 WHEEL_RADIUS_M = 0.1
 TRACK_WIDTH_M = 0.5
 GEAR_RATIO = 2.0
@@ -56,7 +57,7 @@ def sent_bad_frames(log_path: Path) -> dict[str, int] | None:
 
 
 def run(coro: Coroutine[Any, Any, None]) -> None:
-    asyncio.run(asyncio.wait_for(coro, 300.0))
+    asyncio.run(asyncio.wait_for(coro, 5.0 * guard_s()))
 
 
 @contextmanager
@@ -87,15 +88,15 @@ def simulator(log_path: Path, *extra: str) -> Iterator[subprocess.Popen[bytes]]:
 
 def driver() -> tuple[OdriveCanLink, OdriveWheels, WheelOdometry]:
     link = OdriveCanLink(interface="socketcan", channel=CHANNEL, bitrate=None, dbc_path=DBC_PATH, left=LEFT,
-                         right=RIGHT, gear_ratio=GEAR_RATIO, heartbeat_timeout_s=1.0)
-    wheels = OdriveWheels(link, arm_timeout_s=20.0)
+                         right=RIGHT, gear_ratio=GEAR_RATIO, heartbeat_timeout_s=liveness_s(1.0))
+    wheels = OdriveWheels(link, arm_timeout_s=guard_s(20.0))
     odometry = WheelOdometry(link, wheel_radius_m=WHEEL_RADIUS_M, track_width_m=TRACK_WIDTH_M,
                              initial_pose=Pose2D(0.0, 0.0, 0.0))
     return link, wheels, odometry
 
 
-async def wait_until(predicate: Callable[[], bool], what: str, log_path: Path, timeout_s: float = GUARD_S) -> None:
-    deadline = time.monotonic() + timeout_s
+async def wait_until(predicate: Callable[[], bool], what: str, log_path: Path, timeout_s: float | None = None) -> None:
+    deadline = time.monotonic() + (guard_s() if timeout_s is None else timeout_s)
     while not predicate():
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out waiting for {what}; simulator log:\n{log_text(log_path)[-4000:]}")
@@ -127,7 +128,7 @@ def test_arm_drive_odometry_then_heartbeat_fault_when_the_simulator_dies(tmp_pat
             receiver = asyncio.create_task(link.run())
             try:
                 with simulator(log_path) as process:
-                    await asyncio.wait_for(wheels.wait_available(), GUARD_S)
+                    await asyncio.wait_for(wheels.wait_available(), guard_s())
                     await wheels.arm()
                     assert link.axis("left").axis_state == AxisState.CLOSED_LOOP_CONTROL
                     assert link.axis("right").axis_state == AxisState.CLOSED_LOOP_CONTROL
@@ -175,7 +176,7 @@ def test_bad_frames_on_socketcan_are_filtered_or_counted(tmp_path: Path) -> None
             receiver = asyncio.create_task(link.run())
             try:
                 with simulator(log_path, "--fault", "bad-frames:5@1.0"):
-                    await asyncio.wait_for(wheels.wait_available(), GUARD_S)
+                    await asyncio.wait_for(wheels.wait_available(), guard_s())
                     await wait_until(lambda: link.counters()["nonfinite"] >= 5, "the bad frames", log_path)
                     await wait_until(lambda: sent_bad_frames(log_path) is not None, "the sim's report", log_path)
                     sent = sent_bad_frames(log_path)
