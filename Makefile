@@ -67,6 +67,7 @@ vm-setup:
 bench: setup
 	$(VPY) bench/bench_tracker.py
 	$(VPY) bench/bench_recorder.py
+	$(VPY) bench/bench_paths.py
 
 clean-venv:
 	rm -rf $(VENV)

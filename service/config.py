@@ -195,7 +195,7 @@ def build_reference(config: TrajectoryReference | WaypointReference, base_dir: P
 
 
 #: A waypoint file larger than this is refused before it is parsed: YAML loads at roughly
-#: 40,000 points a second here, so this bounds start-up to a few seconds (about 170,000 points).
+#: 40,000 points a second here, so this bounds start-up to a few seconds (about 180,000 points).
 WAYPOINT_FILE_MAX_BYTES = 4 * 1024 * 1024
 
 
@@ -212,7 +212,7 @@ def load_waypoints(path: Path) -> list[tuple[float, float]]:
         raise ConfigError(f"{path}: is a directory, not a waypoint file")
     if size > WAYPOINT_FILE_MAX_BYTES:
         raise ConfigError(f"{path}: waypoint file of {size / 1e6:.1f} MB; the limit is "
-                          f"{WAYPOINT_FILE_MAX_BYTES / 1e6:.1f} MB (about 170,000 points): thin the path")
+                          f"{WAYPOINT_FILE_MAX_BYTES / 1e6:.1f} MB (about 180,000 points): thin the path")
     data = read_yaml(path)
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: a waypoint file is a mapping with 'frame' and 'points'")
