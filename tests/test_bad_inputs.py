@@ -4,6 +4,7 @@ exit code 2, no traceback, whichever verb reads them; and start-up stays bounded
 from __future__ import annotations
 
 import math
+import signal
 import subprocess
 import sys
 import time
@@ -176,3 +177,33 @@ def test_expressions_are_real_valued_and_fail_with_their_place() -> None:
     curve = NumericCurve(compile_expression("u", "x"), compile_expression("1/(10 - u)", "y"))
     with pytest.raises(ExpressionError, match="at u = "):
         check_curve_finite(curve, 20.0, "reference (x, y)")
+
+
+def test_a_start_up_timeout_names_what_was_awaited(tmp_path: Path) -> None:
+    config = tmp_path / "rover.yaml"
+    config.write_text("can: {channel: nobody-here, left: {node_id: 7}, right: {node_id: 9}}\n"
+                      "failsafe: {startup_timeout_s: 1.0}\nrecorder: {enabled: false}\n")
+    result = _neurotrack("run", "--config", str(config))
+    assert result.returncode == 3, result.stderr
+    assert "Traceback" not in result.stderr
+    assert "CAN virtual/nobody-here" in result.stdout + result.stderr
+    assert "left node 7 never heard" in result.stdout + result.stderr
+    assert "right node 9 never heard" in result.stdout + result.stderr
+
+
+def test_sigterm_while_waiting_for_devices_ends_the_start_up(tmp_path: Path) -> None:
+    config = tmp_path / "rover.yaml"
+    config.write_text("can: {channel: nobody-here-either}\nrecorder: {enabled: false}\n")
+    process = subprocess.Popen([sys.executable, "-m", "service.cli", "run", "--config", str(config)], cwd=REPO,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    assert process.stdout is not None
+    lines = []
+    for line in process.stdout:
+        lines.append(line)
+        if "-> waiting" in line:
+            break
+    process.send_signal(signal.SIGTERM)
+    out, _ = process.communicate(timeout=60)
+    text = "".join(lines) + out
+    assert process.returncode == 0, text
+    assert "stop requested: SIGTERM" in text and "Traceback" not in text
