@@ -21,6 +21,8 @@ fail() {
 vng="$(dirname "${NEUROTRACK_PYTHON:-$repo/.venv/bin/python}")/vng"
 [[ -x "$vng" ]] || vng="$(command -v vng || true)"
 [[ -n "$vng" ]] || fail "'vng' not found: install virtme-ng (pip install virtme-ng)"
+# vng runs its helpers (virtme-run) from PATH: those of the same installation (a venv's bin/).
+export PATH="$(dirname "$vng"):$PATH"
 command -v qemu-system-x86_64 >/dev/null 2>&1 || fail "'qemu-system-x86_64' not found: install qemu-system-x86"
 command -v busybox >/dev/null 2>&1 || fail "'busybox' not found (virtme-ng builds its initramfs with it): install busybox-static"
 
