@@ -46,7 +46,7 @@ from service.schedule import FixedRateSchedule
 from service.sinks import NoTelemetry, Telemetry
 from service.systemd import SystemdNotifier
 from service.tracking.kinematics import wheel_speeds_from_twist
-from service.tracking.limits import RoverLimits, ramp_down
+from service.tracking.limits import RoverLimits, apply_limits, ramp_down
 from service.tracking.metrics import Metrics, MetricsAccumulator
 from service.tracking.paths import Reference, WaypointPath
 from service.tracking.telemetry import TrackerStep
@@ -307,7 +307,13 @@ class ControlLoop:
             except Exception as exc:  # the pose is finite: the reference or the controller failed
                 log.error("tracker step failed", exc_info=True)
                 return Ending(describe_exception(exc, "the tracker"), "internal")
-            self._send(step.v_c_mps, step.w_c_radps, now)
+            # The last stage before the wheels: from the command actually sent before, over the time
+            # actually elapsed (a no-op while every cycle steps the tracker; after a hold on a stale
+            # pose the tracker's own limiter would count the held time as time to accelerate).
+            sent = apply_limits(step.v_c_mps, step.w_c_radps, self._last_command, max(now - self._last_command_s, 0.0),
+                                self.limits).twist
+            tracker.last_command = sent
+            self._send(sent.v_mps, sent.w_radps, now)
             self.telemetry.write_step(step)
             self._record_feedback()
             self._metrics.add(step)

@@ -22,6 +22,7 @@ import json
 import math
 import os
 import signal
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -100,6 +101,18 @@ def frozen_pose(step: int) -> Patch:
         if "sample" not in held:
             held["sample"] = original(self)
         return held["sample"]
+    return lambda mp: (held.clear(), _from_step(mp, WheelOdometry, "latest", step, fail))[-1]
+
+
+def paused_pose(step: int, pause_s: float) -> Patch:
+    """The pose stops for ``pause_s`` (longer than the hold, shorter than stale), then goes on."""
+    held: dict[str, Any] = {}
+
+    def fail(original: Any, self: Any, args: tuple[Any, ...]) -> Any:
+        now = time.monotonic()
+        if "since" not in held:
+            held["since"], held["sample"] = now, original(self)
+        return held["sample"] if now - held["since"] < pause_s else original(self)
     return lambda mp: (held.clear(), _from_step(mp, WheelOdometry, "latest", step, fail))[-1]
 
 
@@ -187,6 +200,8 @@ CASES: list[Case] = [
          never_grow_after_freeze=True),
     Case("frozen pose, lenient stale limit", "pose stale", EXIT_FAILSAFE, patch=frozen_pose(150),
          config={"failsafe": {"pose_stale_s": 1.5}}, never_grow_after_freeze=True),
+    Case("pose paused for longer than the hold", "path finished", EXIT_OK, patch=paused_pose(150, 0.2)),
+    Case("pose paused twice", "path finished", EXIT_OK, patch=paused_pose(100, 0.18)),
     Case("CAN interface down", "is down since", EXIT_FAILSAFE, patch=network_down(150)),
     Case("receive lag over its bound", "receive path is", EXIT_FAILSAFE,
          config={"can": {"max_receive_lag_s": 1e-7}}),
