@@ -106,7 +106,7 @@ def _unit_with_a_real_executable(tmp_path: Path) -> Path:
     if not executable.exists():
         pytest.skip(f"{executable} missing: make setup installs it")
     unit = tmp_path / "neurotrack.service"
-    unit.write_text(UNIT.read_text().replace("/opt/neurotrack/venv/bin/neurotrack", str(executable)))
+    unit.write_text(re.sub(r"^ExecStart=\S+", f"ExecStart={executable}", UNIT.read_text(), flags=re.MULTILINE))
     return unit
 
 
