@@ -294,6 +294,8 @@ class OdriveCanLink(Link):
         self._lag_window_count = 0
         self._receive_lag_s: float | None = None
         self._last_lag_s = 0.0
+        self._lag_max_s = 0.0
+        self._rx_now_s = 0.0
 
     # ----------------------------------------------------------------- setup
     @property
@@ -633,7 +635,7 @@ class OdriveCanLink(Link):
         self._clock_measured_monotonic_s = time.monotonic()
 
     def _frame_time(self, msg: can.Message) -> float:
-        now = time.monotonic()
+        self._rx_now_s = now = time.monotonic()
         stamp = msg.timestamp
         if not (isinstance(stamp, float | int) and math.isfinite(stamp) and stamp > 0.0):
             return now
@@ -656,7 +658,9 @@ class OdriveCanLink(Link):
 
     def _measure_lag(self, now: float) -> None:
         lag_s = self._last_lag_s
-        self._counters["rx_lag_max_ms"] = max(self._counters["rx_lag_max_ms"], round(lag_s * 1000.0))
+        if lag_s > self._lag_max_s:
+            self._lag_max_s = lag_s
+            self._counters["rx_lag_max_ms"] = round(lag_s * 1000.0)
         if self._lag_window_start_s is None:
             self._lag_window_start_s = now
         self._lag_window_sum_s += lag_s
@@ -668,10 +672,11 @@ class OdriveCanLink(Link):
     def _dispatch(self, msg: can.Message) -> None:
         self._last_lag_s = 0.0
         t = self._frame_time(msg)
-        self._measure_lag(time.monotonic())
+        self._measure_lag(self._rx_now_s)
         self._counters["rx"] += 1
-        self._rx_since_down = True
-        self._maybe_up()
+        if self._down is not None:
+            self._rx_since_down = True
+            self._maybe_up()
         if msg.is_error_frame:
             self._on_error_frame(msg, t)
             return
