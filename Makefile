@@ -12,7 +12,7 @@ VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.neurotrack-installed
 VM_DEBS := qemu-system-x86 linux-image-amd64 busybox-static can-utils iproute2 kmod
 
-.PHONY: setup run test lint typecheck unit vcan vm-setup bench clean-venv
+.PHONY: setup run test lint typecheck unit vcan vm-setup bench mutation clean-venv
 
 setup: $(STAMP)
 
@@ -63,6 +63,13 @@ vm-setup:
 	  if [ "$$(id -u)" != 0 ]; then echo "the vcan VM needs Debian packages: sudo apt-get install $(VM_DEBS)"; exit 1; fi; \
 	  export DEBIAN_FRONTEND=noninteractive; apt-get update -qq && apt-get install -y -qq $(VM_DEBS) >/dev/null; fi
 	@test -x $(VENV)/bin/vng || $(VPY) -m pip install --quiet --disable-pip-version-check -e '.[vcan]'
+
+# Mutation testing of the tracking core (service/tracking/, every module in it): one mutant at
+# a time, the core's tests with pytest -x; prints the score per module and the surviving
+# mutants, and fails below 95 %. Not part of `make test` (it takes minutes); run it before a
+# change to the core lands. `make mutation MODULES="metrics paths"` for some modules only.
+mutation: setup
+	$(VPY) tests/mutation/mutate.py --fail-under 95 $(MODULES)
 
 bench: setup
 	$(VPY) bench/bench_tracker.py
