@@ -356,7 +356,12 @@ class WaypointPath:
         points += [end for _, end in self._segments[self._robot_segment:]]
         distinct = [p for i, p in enumerate(points) if i == 0 or math.dist(p, points[i - 1]) > 1e-3]
         if len(distinct) < 2:
-            distinct = [(robot.x_m, robot.y_m), self._segments[-1][1]]
+            # The rover is at the end: nothing is left. The last END_SNAP_M of the last
+            # segment ends where this path ends, with its heading, and its first sample
+            # is finished (the rover is within the snap distance of its end).
+            ax, ay, ux, uy, length, _ = self._geometry[-1]
+            end = (ax + length * ux, ay + length * uy)
+            distinct = [(end[0] - self.END_SNAP_M * ux, end[1] - self.END_SNAP_M * uy), end]
         return WaypointPath(distinct, self.v0_mps, self.tau_s, self.tau2_m)
 
     def sample(self, t_s: float, robot: Pose2D) -> DesiredState:

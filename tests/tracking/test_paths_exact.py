@@ -281,11 +281,22 @@ def finished_path() -> WaypointPath:
     return path
 
 
-@pytest.mark.parametrize("robot", [Pose2D(3.2, 2.5, 0.0), Pose2D(3.0, 2.0005, 1.0)])
+@pytest.mark.parametrize("robot", [Pose2D(3.2, 2.5, 0.0), Pose2D(3.0, 2.05, 1.0)])
 def test_the_rest_of_a_finished_path_leads_from_the_rover_to_the_end(robot: Pose2D) -> None:
     rest = finished_path().remaining_from(robot)
     assert rest.points == [(robot.x_m, robot.y_m), (3.0, 2.0)]
     assert rest.tau_s == 0.5 and rest.tau2_m == 0.5 and rest.v0_mps == 1.0
+
+
+@pytest.mark.parametrize("robot", [Pose2D(3.0, 2.0, 0.3), Pose2D(3.0, 1.9996, 0.3), Pose2D(3.0005, 2.0005, 0.3)])
+def test_the_rest_of_a_path_from_its_end_is_a_path_that_is_already_done(robot: Pose2D) -> None:
+    """A takeover that leaves the rover at the end: nothing is left to track, and resuming
+    must not fail. The rest ends where the path ends, with its final heading, and its
+    first sample says it is finished."""
+    path = finished_path()
+    rest = path.remaining_from(robot)
+    assert pose_tuple(rest.goal) == pytest.approx(pose_tuple(path.goal))
+    assert rest.sample(0.0, robot).finished
 
 
 def test_the_rest_of_a_path_keeps_the_segments_ahead_of_where_the_rover_was_tracked() -> None:
