@@ -33,9 +33,10 @@ def test_arc_integration_follows_the_circle() -> None:
     # v = 1, w = 1 for pi/2 s from the origin heading 0: a quarter circle of radius 1.
     pose = integrate_arc(Pose2D(0.0, 0.0, 0.0), 1.0, 1.0, math.pi / 2)
     assert (pose.x_m, pose.y_m, pose.theta_rad) == pytest.approx((1.0, 1.0, math.pi / 2))
-    # Straight: no heading change.
-    assert integrate_arc(Pose2D(1.0, 2.0, 0.5), 2.0, 0.0, 0.5) == pytest.approx(
-        Pose2D(1.0 + math.cos(0.5), 2.0 + math.sin(0.5), 0.5))
+    # Straight: no heading change. (pytest.approx does not look inside a dataclass: compare tuples.)
+    straight = integrate_arc(Pose2D(1.0, 2.0, 0.5), 2.0, 0.0, 0.5)
+    assert (straight.x_m, straight.y_m, straight.theta_rad) == pytest.approx(
+        (1.0 + math.cos(0.5), 2.0 + math.sin(0.5), 0.5))
 
 
 def test_odometry_inverts_the_wheel_speeds() -> None:
@@ -81,10 +82,11 @@ def test_acceleration_limits_hold(v: float, w: float, pv: float, pw: float, dt: 
 
 def test_ramp_down_reaches_zero_within_the_acceleration_limit() -> None:
     command, steps = Twist2D(1.0, 1.5), 0
-    while command != Twist2D(0.0, 0.0):
+    while command != Twist2D(0.0, 0.0) and steps < 1000:  # bounded: a ramp that never ends fails below
         nxt = ramp_down(command, 0.01, LIMITS)
         assert abs(nxt.v_mps - command.v_mps) <= 2.0 * 0.01 + 1e-12
         command, steps = nxt, steps + 1
+    assert command == Twist2D(0.0, 0.0)
     assert steps == 50  # 1 m/s at 2 m/s^2 in 0.01 s steps
 
 

@@ -37,7 +37,11 @@ def test_trajectory_knows_when_it_is_finished() -> None:
     assert not ref.sample(2.99, ORIGIN).finished
     assert ref.sample(3.0, ORIGIN).finished
     after = ref.sample(4.0, ORIGIN)
-    assert after.finished and after.v_d == 0.0 and after.pose == ref.goal
+    # Held at the end: x_d(3) = 3 - tau (1 - exp(-3/tau)) on the line y = 0, heading 0.
+    end_x = 3.0 - 0.5 * (1.0 - math.exp(-6.0))
+    assert after.finished and after.v_d == 0.0
+    assert (after.pose.x_m, after.pose.y_m, after.pose.theta_rad) == pytest.approx((end_x, 0.0, 0.0))
+    assert (ref.goal.x_m, ref.goal.y_m, ref.goal.theta_rad) == pytest.approx((end_x, 0.0, 0.0))
 
 
 def test_time_warp_closed_form_matches_its_rate() -> None:
@@ -79,7 +83,8 @@ def test_waypoint_path_heading_jumps_at_corners_and_desired_point_advances() -> 
     path = WaypointPath([(0.0, 0.0), (2.0, 0.0), (2.0, 2.0)], v0_mps=1.0, tau_s=0.0, tau2_m=0.0)
     assert path.length_m == pytest.approx(4.0)
     assert path.pose_at(1.0) == Pose2D(1.0, 0.0, 0.0)
-    assert path.pose_at(3.0) == pytest.approx(Pose2D(2.0, 1.0, math.pi / 2))
+    corner = path.pose_at(3.0)  # (pytest.approx does not look inside a dataclass: compare tuples)
+    assert (corner.x_m, corner.y_m, corner.theta_rad) == pytest.approx((2.0, 1.0, math.pi / 2))
     robot = Pose2D(0.0, 0.0, 0.0)
     path.sample(0.0, robot)
     state = path.sample(1.5, robot)

@@ -55,14 +55,14 @@ def test_neurodynamic_velocity_steps_are_ten_times_smaller_than_backstepping(neu
     smooth = run(neuro).metrics["max_dv_per_step_mps"]
     jumpy = run(baseline).metrics["max_dv_per_step_mps"]
     assert isinstance(smooth, float) and isinstance(jumpy, float)
-    assert 10.0 * smooth <= jumpy
+    assert 0.0 < 10.0 * smooth <= jumpy  # (both 0 would pass the ratio alone)
 
 
 def test_discrete_controller_smooths_the_turn_rate_at_corners_too() -> None:
     smooth = run("paper-discrete").metrics["max_dw_per_step_radps"]
     jumpy = run("paper-discrete-backstepping").metrics["max_dw_per_step_radps"]
     assert isinstance(smooth, float) and isinstance(jumpy, float)
-    assert 10.0 * smooth <= jumpy
+    assert 0.0 < 10.0 * smooth <= jumpy  # (both 0 would pass the ratio alone)
 
 
 def test_backstepping_starts_with_a_velocity_jump() -> None:
