@@ -174,8 +174,7 @@ def _walk(tree: ast.AST) -> Iterator[tuple[ast.AST, str]]:
     yield from visit(tree, None, ())
 
 
-def find_mutants(module_file: Path) -> list[Mutant]:
-    source = module_file.read_text()
+def find_mutants(module_file: Path, source: str) -> list[Mutant]:
     tree = ast.parse(source)
     mutants: list[Mutant] = []
     seen: dict[tuple[str, str, str, str], int] = {}
@@ -190,8 +189,10 @@ def find_mutants(module_file: Path) -> list[Mutant]:
     return mutants
 
 
-def mutated_code(module_file: Path, mutant: Mutant) -> CodeType:
-    tree = ast.parse(module_file.read_text())
+def mutated_code(module_file: Path, source: str, mutant: Mutant) -> CodeType:
+    """The module's code with one mutant in it, compiled from the ``source`` it was found in
+    (so that a file edited during a run cannot shift the mutants)."""
+    tree = ast.parse(source)
     for node_index, (node, _scope) in enumerate(_walk(tree)):
         if node_index == mutant.node_index:
             replacement = _variants(node)[mutant.variant_index][1](node)
@@ -357,7 +358,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.path.insert(0, str(ROOT))
     equivalents = load_equivalents()
     files = modules(args.modules)
-    plan = {f: find_mutants(f) for f in files}
+    sources = {f: f.read_text() for f in files}
+    plan = {f: find_mutants(f, sources[f]) for f in files}
     if args.list:
         for f, mutants in plan.items():
             for m in mutants:
@@ -390,7 +392,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         killed = equivalent = survived = 0
         for m in mutants:
             key = m.key()
-            finder = _MutantFinder(fullname, f, mutated_code(f, m))
+            finder = _MutantFinder(fullname, f, mutated_code(f, sources[f], m))
             result, _seconds, log = run_once(tests, finder, timeout_s)
             if result == "error":
                 print(log)
