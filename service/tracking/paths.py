@@ -359,9 +359,8 @@ class WaypointPath:
             # The rover is at the end: nothing is left. The last END_SNAP_M of the last
             # segment ends where this path ends, with its heading, and its first sample
             # is finished (the rover is within the snap distance of its end).
-            ax, ay, ux, uy, length, _ = self._geometry[-1]
-            end = (ax + length * ux, ay + length * uy)
-            distinct = [(end[0] - self.END_SNAP_M * ux, end[1] - self.END_SNAP_M * uy), end]
+            (end_x, end_y), (ux, uy) = self._segments[-1][1], self._geometry[-1][2:4]
+            distinct = [(end_x - self.END_SNAP_M * ux, end_y - self.END_SNAP_M * uy), (end_x, end_y)]
         return WaypointPath(distinct, self.v0_mps, self.tau_s, self.tau2_m)
 
     def sample(self, t_s: float, robot: Pose2D) -> DesiredState:

@@ -281,6 +281,17 @@ def finished_path() -> WaypointPath:
     return path
 
 
+def test_the_rest_of_a_path_from_its_end_is_its_last_centimetre() -> None:
+    # A last segment at a slant, (3, 2) to (6, 6): direction (0.6, 0.8).
+    path = WaypointPath([(0.0, 0.0), (3.0, 0.0), (3.0, 2.0), (6.0, 6.0)], v0_mps=1.0, tau_s=0.0, tau2_m=0.0)
+    for k in range(12):
+        path.sample(float(k), ORIGIN)
+    rest = path.remaining_from(Pose2D(6.0, 6.0, 0.0))
+    assert rest.points == [pytest.approx((6.0 - 0.006, 6.0 - 0.008)), (6.0, 6.0)]
+    assert rest.length_m == pytest.approx(0.01)
+    assert pose_tuple(rest.goal) == pytest.approx(pose_tuple(path.goal))
+
+
 @pytest.mark.parametrize("robot", [Pose2D(3.2, 2.5, 0.0), Pose2D(3.0, 2.05, 1.0)])
 def test_the_rest_of_a_finished_path_leads_from_the_rover_to_the_end(robot: Pose2D) -> None:
     rest = finished_path().remaining_from(robot)
@@ -309,3 +320,37 @@ def test_the_rest_of_a_path_keeps_the_segments_ahead_of_where_the_rover_was_trac
     # On the path already: the rover's point is not repeated.
     on_path = path.remaining_from(Pose2D(2.0, 1.8, 0.0))
     assert on_path.points == [(2.0, 1.8), (2.0, 2.0), (0.0, 2.0)]
+
+
+def test_the_robot_is_projected_onto_slanted_segments_off_the_origin() -> None:
+    # (1, 2) -> (4, 6) -> (8, 3): two segments of 5 m, directions (0.6, 0.8) and (0.8, -0.6).
+    path = constant_speed_path([(1.0, 2.0), (4.0, 6.0), (8.0, 3.0)])
+    path.sample(0.0, Pose2D(1.0, 2.0, 0.0))
+    path.sample(6.0, Pose2D(1.0, 2.0, 0.0))  # the desired point 1 m into the second segment
+    # 2.5 m along the first segment and 0.3 m to its left.
+    path.sample(6.01, Pose2D(1.0 + 0.6 * 2.5 - 0.8 * 0.3, 2.0 + 0.8 * 2.5 + 0.6 * 0.3, 0.0))
+    assert path.s_robot_m == pytest.approx(2.5)
+    # 1.5 m along the second and 0.2 m to its side.
+    path.sample(6.02, Pose2D(4.0 + 0.8 * 1.5 + 0.6 * 0.2, 6.0 - 0.6 * 1.5 + 0.8 * 0.2, 0.0))
+    assert path.s_robot_m == pytest.approx(6.5)
+
+
+def test_the_closest_point_is_the_nearer_segment_not_the_later_one() -> None:
+    path = constant_speed_path([(0.0, 0.0), (2.0, 0.0), (2.0, 2.0)])
+    path.sample(0.0, ORIGIN)
+    path.sample(2.5, ORIGIN)  # the desired point on the second segment
+    path.sample(2.51, Pose2D(1.0, 0.3, 0.0))  # 0.3 m from the first segment, 1 m from the second
+    assert path.s_robot_m == pytest.approx(1.0)
+    # Beyond the end of the first segment and beside the second: clamped ends are compared.
+    path.sample(2.52, Pose2D(2.4, 0.5, 0.0))
+    assert path.s_robot_m == pytest.approx(2.5)
+
+
+def test_a_robot_as_near_an_earlier_part_of_the_path_as_a_later_one_is_on_the_earlier() -> None:
+    """A U-turn: the robot midway between the way out and the way back is on the way out,
+    so the path is followed in order."""
+    path = constant_speed_path([(0.0, 0.0), (2.0, 0.0), (2.0, 1.0), (0.0, 1.0)])
+    path.sample(0.0, ORIGIN)
+    path.sample(3.5, ORIGIN)  # the desired point on the way back
+    path.sample(3.51, Pose2D(1.0, 0.5, 0.0))
+    assert path.s_robot_m == pytest.approx(1.0)
