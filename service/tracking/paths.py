@@ -165,7 +165,10 @@ def compile_expression(text: str, where: str) -> Callable[[float], float]:
     def evaluate(u: float) -> float:
         return float(eval(code, {"__builtins__": {}}, {**_EXPRESSION_NAMES, "u": u}))
 
-    evaluate(0.0)  # fail now, naming the expression, rather than mid-run
+    try:  # fail now, naming the expression, rather than mid-run (a curve starts at u = 0)
+        evaluate(0.0)
+    except (ArithmeticError, ValueError, TypeError) as exc:
+        raise ValueError(f"{where}: {text!r} cannot be evaluated at u = 0: {exc}") from None
     return evaluate
 
 

@@ -15,6 +15,7 @@ from service.tracking.paths import (
     TimeWarp,
     Trajectory,
     WaypointPath,
+    compile_expression,
     figure_eight,
 )
 from service.tracking.types import NonFiniteInputError, Pose2D
@@ -162,6 +163,20 @@ def test_a_trajectory_that_leaves_the_finite_numbers_is_refused() -> None:
     ref = Trajectory(NumericCurve(lambda u: 1e306 * u, lambda u: 0.0), NO_RAMPS)
     with pytest.raises(NonFiniteInputError, match="trajectory sample"):
         ref.sample(1000.0, ORIGIN)
+
+
+@pytest.mark.parametrize(("text", "why"), [("sqrt(u - 1)", "math domain error"), ("1/u", "division by zero"),
+                                           ("sin(u, 2)", "takes exactly one argument")])
+def test_an_expression_that_fails_at_the_start_of_its_curve_is_refused_by_name(text: str, why: str) -> None:
+    with pytest.raises(ValueError, match=rf"^reference\.x: .* cannot be evaluated at u = 0: .*{why}"):
+        compile_expression(text, "reference.x")
+
+
+def test_an_expression_is_evaluated_at_any_u() -> None:
+    x = compile_expression("sqrt(u + 1) - u**2 % 3", "reference.x")
+    assert x(0.0) == 1.0
+    assert x(3.0) == pytest.approx(2.0 - 0.0)
+    assert x(1.5) == pytest.approx(math.sqrt(2.5) - 2.25)
 
 
 # --- waypoint paths -------------------------------------------------------------------------
