@@ -382,6 +382,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"{total} mutants over {len(files)} modules; tests: {len(core_tests)} files "
           f"({baseline_s:.1f} s unmutated, timeout {timeout_s:.0f} s)", flush=True)
 
+    run_started = time.monotonic()
     rows: list[tuple[str, int, int, int, int, float | None]] = []
     used_equivalents: set[str] = set()
     surviving: list[Mutant] = []
@@ -429,6 +430,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if all_scored:
         print(f"| all | {sum(r[1] for r in rows)} | {all_killed} | {sum(r[3] for r in rows)} | "
               f"{sum(r[4] for r in rows)} | {100.0 * all_killed / all_scored:.1f} % |")
+    print(f"({time.monotonic() - run_started:.0f} s)")
     if surviving:
         print("\nsurviving mutants:")
         for m in surviving:
