@@ -19,7 +19,7 @@ from service.tracking.paths import Reference, WaypointPath
 from service.tracking.types import Pose2D
 
 if TYPE_CHECKING:  # the MAVLink driver is imported only when a MAVLink kind is chosen
-    from drivers.mavlink_link import MavlinkLink
+    from drivers.mavlink import MavlinkLink
 
 log = logging.getLogger(__name__)
 
@@ -35,7 +35,7 @@ class Assembly:
 
 
 def _odrive_link(config: DaemonConfig, base_dir: Path, tap: RawTap | None) -> Link:
-    from drivers.odrive_can import AxisConfig, OdriveCanLink
+    from drivers.odrive import AxisConfig, OdriveCanLink
 
     can = config.can
     return OdriveCanLink(
@@ -47,7 +47,7 @@ def _odrive_link(config: DaemonConfig, base_dir: Path, tap: RawTap | None) -> Li
 
 
 def _mavlink_link(config: DaemonConfig, tap: RawTap | None) -> Link:
-    from drivers.mavlink_link import MavlinkLink
+    from drivers.mavlink import MavlinkLink
 
     mav = config.mavlink
     return MavlinkLink(endpoint=mav.endpoint, source_system=mav.source_system,
@@ -68,7 +68,7 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
 
     mavlink_link: MavlinkLink | None = None
     if needs_mavlink:
-        from drivers.mavlink_link import MavlinkLink
+        from drivers.mavlink import MavlinkLink
 
         link = links["mavlink"]
         assert isinstance(link, MavlinkLink)
@@ -76,7 +76,7 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
 
     pose_source: PoseSource
     if config.pose_source.kind == "wheel_odometry":
-        from drivers.odrive_can import OdriveCanLink, WheelOdometry
+        from drivers.odrive import OdriveCanLink, WheelOdometry
 
         can_link = links["can"]
         assert isinstance(can_link, OdriveCanLink)
@@ -95,7 +95,7 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
 
     actuator: Actuator
     if config.actuator.kind == "odrive":
-        from drivers.odrive_can import OdriveCanLink, OdriveWheels
+        from drivers.odrive import OdriveCanLink, OdriveWheels
 
         can_link = links["can"]
         assert isinstance(can_link, OdriveCanLink)
