@@ -70,7 +70,9 @@ def test_figure_eight_period_size_and_speed() -> None:
     omega = 2.0 * math.pi / 20.0
     for u in (0.0, 1.3, 7.0):
         assert curve.position(u + 20.0) == pytest.approx(curve.position(u), abs=1e-9)  # one loop per period
-        assert curve.position(u + 10.0) != pytest.approx(curve.position(u), abs=1e-3) or u == 0.0
+        # Half a period on: mirrored across x = cx (the other lobe), the same y.
+        (x, y), (x_half, y_half) = curve.position(u), curve.position(u + 10.0)
+        assert (x_half - 1.0, y_half) == pytest.approx((-(x - 1.0), y), abs=1e-9)
     assert curve.position(5.0) == pytest.approx((4.0, -2.0), abs=1e-12)  # a quarter: the right extreme
     assert curve.position(15.0) == pytest.approx((-2.0, -2.0), abs=1e-12)
     assert curve.position(2.5) == pytest.approx((1.0 + 3.0 * math.sqrt(0.5), -2.0 + 1.5), abs=1e-12)
