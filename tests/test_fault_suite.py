@@ -39,7 +39,7 @@ from service.recording.recorder import Recorder
 from service.runtime import EXIT_FAILSAFE, EXIT_INTERNAL, EXIT_OK
 from service.tracking.control import DiscretePathController
 from service.tracking.paths import ExpressionError, WaypointPath
-from tests.daemon_harness import Observer, assert_commands_within_acceleration_limits, run, straight_config
+from tests.daemon_harness import Observer, assert_commands_within_acceleration_limits, merge, run, straight_config
 
 Patch = Callable[[pytest.MonkeyPatch], None]
 
@@ -254,7 +254,10 @@ def test_fault(case: Case, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caps
     _count_steps(monkeypatch)
     if case.patch is not None:
         case.patch(monkeypatch)
-    data = straight_config(recorder={"enabled": True, "directory": str(tmp_path)}, **case.config)
+    # A stale limit with room for a shared machine's hiccups (the simulator shares the daemon's event
+    # loop here); the cases about staleness set their own.
+    data = merge(straight_config(recorder={"enabled": True, "directory": str(tmp_path)},
+                                 failsafe={"pose_stale_s": 0.4}), case.config)
     summary, observer, config = run(data, faults=case.faults)
     printed = capsys.readouterr().out
 
