@@ -277,7 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     scenario = verbs.add_parser("scenario", help="run a lock-step simulation scenario, print metrics, plot")
     scenario.add_argument("scenario", help="a shipped scenario name (config/scenarios) or a YAML file")
-    scenario.add_argument("--controller", choices=["neurodynamic", "discrete", "backstepping"],
+    scenario.add_argument("--controller", choices=["neurodynamic", "discrete", "backstepping", "pure_pursuit",
+                                                   "stanley"],
                           help="override the scenario's controller (gains from the scenario)")
     scenario.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     scenario.add_argument("--out", type=Path, default=Path("out"), help="where PNG plots go (default: out/)")

@@ -14,6 +14,7 @@ from typing import Annotated, Any, Literal, TypeVar
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from service.tracking.baselines import RegulatedPurePursuit, RppParams, Stanley, StanleyParams
 from service.tracking.control import (
     BacksteppingController,
     BacksteppingGains,
@@ -29,6 +30,7 @@ from service.tracking.paths import (
     Curve,
     Line,
     NumericCurve,
+    PlannedWaypointPath,
     Reference,
     TimeWarp,
     Trajectory,
@@ -36,6 +38,7 @@ from service.tracking.paths import (
     compile_expression,
     figure_eight,
 )
+from service.tracking.speed_profile import ProfileLimits
 from service.tracking.types import Pose2D
 
 #: The repository's config folder (scenarios, paths, the DBC, the systemd unit).
@@ -71,11 +74,13 @@ class PoseConfig(Model):
 class ControllerConfig(Model):
     """Which tracking law, with the paper's gains; each law reads only its own gains."""
 
-    kind: Literal["neurodynamic", "discrete", "backstepping"] = Field(
+    kind: Literal["neurodynamic", "discrete", "backstepping", "pure_pursuit", "stanley"] = Field(
         "discrete",
         description="neurodynamic = (14)-(16) for smooth trajectories; discrete = (27)-(30) for waypoint "
         "polylines (a second neuron smooths heading jumps); backstepping = the baseline (12)-(13), "
-        "whose commands jump: for comparison only.")
+        "whose commands jump: for comparison only; pure_pursuit = Nav2's Regulated Pure Pursuit, stanley = "
+        "the Stanley controller (PythonRobotics): baselines that follow the path's geometry from the pose "
+        "(service/tracking/baselines.py), with the same rover limits on their commands.")
     A: PositiveFloat = Field(10.0, description="Neuron passive decay rate A (1/s). Larger: v_s follows e_D "
                              "faster but with a smaller gain B/A near zero error.")
     B: PositiveFloat = Field(3.0, description="Neuron upper bound B (m/s for v_s, rad for beta).")
@@ -86,6 +91,16 @@ class ControllerConfig(Model):
     c1: PositiveFloat = Field(10.0, description="Backstepping longitudinal gain c1 of (12).")
     c2: PositiveFloat = Field(2.0, description="Backstepping lateral gain c2 of (13).")
     c3: PositiveFloat = Field(2.0, description="Backstepping heading gain c3 of (13).")
+    speed_mps: PositiveFloat | None = Field(None, description="Pure pursuit's desired_linear_vel, Stanley's "
+                                            "target speed; None: the path's cruise speed v0.")
+    lookahead_time_s: PositiveFloat = Field(1.5, description="Pure pursuit: lookahead = |v| lookahead_time ...")
+    min_lookahead_m: PositiveFloat = Field(0.3, description="... clamped to at least this ...")
+    max_lookahead_m: PositiveFloat = Field(0.9, description="... and at most this (Nav2's defaults).")
+    regulated_min_radius_m: PositiveFloat = Field(0.9, description="Pure pursuit: slower below this path radius.")
+    stanley_k: PositiveFloat = Field(0.5, description="Stanley's cross-track gain k.")
+    stanley_wheelbase_m: PositiveFloat = Field(0.5, description="Stanley: the front point this far ahead, and "
+                                               "the bicycle's wheelbase L of w = v tan(delta) / L.")
+    stop_tolerance_m: PositiveFloat = Field(0.05, description="Baselines: stop commanding within this of the goal.")
 
     def build(self) -> Controller:
         neuro = NeurodynamicGains(k2=self.k2, k3=self.k3, neuron=ShuntingParams(A=self.A, B=self.B, D=self.D))
@@ -93,6 +108,14 @@ class ControllerConfig(Model):
             return NeurodynamicController(neuro)
         if self.kind == "discrete":
             return DiscretePathController(neuro)
+        if self.kind == "pure_pursuit":
+            return RegulatedPurePursuit(RppParams(
+                desired_linear_vel_mps=self.speed_mps, lookahead_time_s=self.lookahead_time_s,
+                min_lookahead_m=self.min_lookahead_m, max_lookahead_m=self.max_lookahead_m,
+                regulated_min_radius_m=self.regulated_min_radius_m, goal_tolerance_m=self.stop_tolerance_m))
+        if self.kind == "stanley":
+            return Stanley(StanleyParams(target_speed_mps=self.speed_mps, k=self.stanley_k,
+                                         wheelbase_m=self.stanley_wheelbase_m, goal_tolerance_m=self.stop_tolerance_m))
         return BacksteppingController(BacksteppingGains(c1=self.c1, c2=self.c2, c3=self.c3))
 
 
@@ -152,6 +175,15 @@ class ExpressionReference(_TrajectoryRamps):
         return NumericCurve(compile_expression(self.x, "reference.x"), compile_expression(self.y, "reference.y"))
 
 
+WaypointProfile = Literal["planned", "paper"]
+PROFILE_DOC = ("planned: the desired posture respects the rover (corners become arcs within corner_tolerance_m, "
+               "the speed is planned from rover.limits and rover.actuator_lag_s, the desired point's lead over the "
+               "rover is bounded; service/tracking/speed_profile.py). paper: section V exactly, v_r = v0 (1 - "
+               "exp(-t/tau)) (1 - exp(-s/tau2)) whatever the rover can do, the heading jumping at each corner.")
+CORNER_TOLERANCE_DOC = ("Planned profile: the farthest the desired posture passes from a corner (the arc that "
+                        "replaces it). Smaller: closer to the corner, but slower through it (the arc is tighter).")
+
+
 class WaypointReference(Model):
     kind: Literal["waypoints"]
     points: list[tuple[FiniteFloat, FiniteFloat]] | None = Field(
@@ -160,7 +192,10 @@ class WaypointReference(Model):
                              "relative to the config file.")
     v0_mps: PositiveFloat = Field(1.0, description="Cruise speed v0 along the polyline.")
     tau_s: NonNegativeFloat = Field(0.5, description="Start ramp time constant (s).")
-    tau2_m: NonNegativeFloat = Field(0.5, description="Stop ramp constant (m): v_r = v0 (1 - exp(-s/tau2)).")
+    tau2_m: NonNegativeFloat = Field(0.5, description="Stop ramp constant (m): v_r = v0 (1 - exp(-s/tau2)). "
+                                     "Paper profile only (the planned one brakes by the rover's limits and lag).")
+    profile: WaypointProfile = Field("planned", description=PROFILE_DOC)
+    corner_tolerance_m: PositiveFloat = Field(0.05, description=CORNER_TOLERANCE_DOC)
 
     @model_validator(mode="after")
     def _one_source(self) -> WaypointReference:
@@ -179,10 +214,23 @@ TrajectoryReference = LineReference | CircleReference | FigureEightReference | E
 ReferenceConfig = Annotated[TrajectoryReference | WaypointReference, Field(discriminator="kind")]
 
 
-def build_reference(config: TrajectoryReference | WaypointReference, base_dir: Path) -> Reference:
+def build_reference(config: TrajectoryReference | WaypointReference, base_dir: Path,
+                    rover: RoverConfig | None = None) -> Reference:
+    """The reference of ``config``; a planned waypoint path plans with ``rover``'s limits (none: unlimited)."""
     if isinstance(config, WaypointReference):
-        return WaypointPath(config.polyline(base_dir), config.v0_mps, config.tau_s, config.tau2_m)
+        return build_waypoint_path(config.polyline(base_dir), config, rover)
     return Trajectory(config.curve(base_dir), config.warp())
+
+
+def build_waypoint_path(points: list[tuple[float, float]], config: WaypointReference | MissionReference,
+                        rover: RoverConfig | None) -> WaypointPath:
+    """A polyline as the configured profile: section V exactly, or planned from the rover's limits."""
+    if config.profile == "paper":
+        return WaypointPath(points, config.v0_mps, config.tau_s, config.tau2_m)
+    rover = rover or RoverConfig()
+    limits = ProfileLimits.from_rover(rover.rover_limits(), config.v0_mps, rover.actuator_lag_s,
+                                      config.corner_tolerance_m)
+    return PlannedWaypointPath(points, config.v0_mps, config.tau_s, limits)
 
 
 def load_waypoints(path: Path) -> list[tuple[float, float]]:
@@ -246,6 +294,10 @@ class RoverConfig(Model):
     track_width_m: PositiveFloat = Field(0.5, description="D_w of (25)-(26), between the wheel contact "
                                          "points. Too small: the rover turns less than commanded.")
     limits: LimitsConfig = LimitsConfig()
+    actuator_lag_s: NonNegativeFloat = Field(
+        0.0, description="How long the rover's speed takes to follow a command (first-order time constant, s). "
+        "The planned waypoint profile brakes this much earlier for corners and the stop; too small: the rover "
+        "runs wide at corners and past the goal; too large: it slows early.")
 
     def rover_limits(self) -> RoverLimits:
         lim = self.limits
@@ -394,6 +446,8 @@ class MissionReference(Model):
     tau_s: NonNegativeFloat = Field(0.5, description="Start ramp time constant (s).")
     tau2_m: NonNegativeFloat = Field(0.5, description="Stop ramp constant (m).")
     start_from_robot: bool = Field(True, description="Start the polyline at the rover's position.")
+    profile: WaypointProfile = Field("planned", description=PROFILE_DOC)
+    corner_tolerance_m: PositiveFloat = Field(0.05, description=CORNER_TOLERANCE_DOC)
 
 
 DaemonPathConfig = Annotated[TrajectoryReference | WaypointReference | MissionReference, Field(discriminator="kind")]

@@ -37,7 +37,7 @@ def build_scenario(config: ScenarioConfig, base_dir: Path | None = None) -> Scen
     """A fresh run of ``config``; ``base_dir`` resolves file names in it (default: ``config/scenarios``)."""
     return Scenario(
         name=config.name,
-        reference=build_reference(config.reference, base_dir or CONFIG_DIR / "scenarios"),
+        reference=build_reference(config.reference, base_dir or CONFIG_DIR / "scenarios", config.rover),
         controller=config.controller.build(),
         limits=config.rover.rover_limits(),
         plant=plant_params(config.plant, config.rover),

@@ -13,9 +13,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from drivers.interfaces import Actuator, Link, PoseSource, RawTap
-from service.config import DaemonConfig, MissionReference, build_reference, resolve_path
+from service.config import DaemonConfig, MissionReference, build_reference, build_waypoint_path, resolve_path
 from service.runtime import ReferenceFactory
-from service.tracking.paths import Reference, WaypointPath
+from service.tracking.paths import Reference
 from service.tracking.types import Pose2D
 
 if TYPE_CHECKING:  # the MAVLink driver is imported only when a MAVLink kind is chosen
@@ -123,11 +123,11 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
             if path.start_from_robot:
                 points = [(robot.x_m, robot.y_m), *points]
             log.info("mission: %d waypoints -> a %d-point local polyline", len(items), len(points))
-            return WaypointPath(points, path.v0_mps, path.tau_s, path.tau2_m)
+            return build_waypoint_path(points, path, config.rover)
 
         factory: ReferenceFactory = mission_reference
     else:
-        reference = build_reference(path, base_dir)
+        reference = build_reference(path, base_dir, config.rover)
 
         async def fixed_reference(robot: Pose2D) -> Reference:
             return reference

@@ -10,4 +10,5 @@ reference:
   v0_mps: 1.0
   tau_s: 0.5
   tau2_m: 0.5
+  profile: paper   # section V exactly
 initial_pose: {x_m: 5.0, y_m: 5.0, theta_rad: 0.0}

@@ -247,6 +247,8 @@ TRACKER_STEP_SCHEMA: Final = _object(
         "wheels": _WHEEL_SPEEDS,
         "finished": {"type": "boolean"},
         "controller": _STRING,
+        "path_cross_track_m": _described(_NULLABLE_NUMBER, "signed distance to the path itself, right positive"),
+        "corner_outside_m": _described(_NULLABLE_NUMBER, "distance outside the turn while near a corner"),
     },
     title="neurotrack.TrackerStep",
     description="One control step, in the paper's symbols (service.tracking.telemetry.TrackerStep)",
@@ -418,6 +420,8 @@ def step_message(step: TrackerStep) -> JsonObject:
         "wheels": _wheel_speeds(step.wheels),
         "finished": step.finished,
         "controller": step.controller,
+        "path_cross_track_m": step.path_cross_track_m,
+        "corner_outside_m": step.corner_outside_m,
     }
 
 
@@ -591,6 +595,11 @@ def step_from_message(message: Mapping[str, Any]) -> TrackerStep:
         wheels=_wheels_from(message, "wheels", where),
         finished=finished,
         controller=controller,
+        # Absent from logs written before these were recorded.
+        path_cross_track_m=_optional_float(message, "path_cross_track_m", where) if "path_cross_track_m" in message
+        else None,
+        corner_outside_m=_optional_float(message, "corner_outside_m", where) if "corner_outside_m" in message
+        else None,
     )
 
 

@@ -15,6 +15,8 @@ from service.tracking.telemetry import TrackerStep
 SETTLE_POS_M = 0.05
 #: ... and the heading error under this, until the end.
 SETTLE_HEADING_RAD = 0.05
+#: A cross-track error within this of zero has no sign (encoder and GPS noise are not an oscillation).
+SIGN_DEAD_BAND_M = 0.01
 
 Metrics = dict[str, float | int | str | None]
 
@@ -33,9 +35,19 @@ class MetricsAccumulator:
         self.sum_sq_cross = 0.0
         self.settled_since: float | None = None
         self._previous_v = self._previous_w = 0.0
+        # Against the path itself (steps that carry it).
+        self.path_count = 0
+        self.sum_sq_path = self.max_path = 0.0
+        self.corner_overshoot: float | None = None
+        self.max_sign_changes = 0
+        self._corner_sign = 0
+        self._corner_changes = 0
+        self.peak_jerk = 0.0
+        self._previous_accel: float | None = None
 
     def add(self, step: TrackerStep) -> None:
-        dv = abs(step.v_c_mps - self._previous_v)
+        dv_signed = step.v_c_mps - self._previous_v
+        dv = abs(dv_signed)
         dw = abs(step.w_c_radps - self._previous_w)
         self.max_dv = max(self.max_dv, dv)
         self.max_dw = max(self.max_dw, dw)
@@ -43,7 +55,13 @@ class MetricsAccumulator:
             self.peak_accel = max(self.peak_accel, dv / step.dt_s)
             self.peak_ang_accel = max(self.peak_ang_accel, dw / step.dt_s)
         self._previous_v, self._previous_w = step.v_c_mps, step.w_c_radps
+        if step.dt_s > 0.0:
+            accel = dv_signed / step.dt_s
+            if self._previous_accel is not None:
+                self.peak_jerk = max(self.peak_jerk, abs(accel - self._previous_accel) / step.dt_s)
+            self._previous_accel = accel
         self.sum_sq_cross += step.e_L_m * step.e_L_m
+        self._add_path(step)
         inside = math.hypot(step.e_D_m, step.e_L_m) < self.pos_m and abs(step.e_theta_rad) < self.heading_rad
         if not inside:
             self.settled_since = None
@@ -53,6 +71,25 @@ class MetricsAccumulator:
             self.first = step
         self.last = step
         self.count += 1
+
+    def _add_path(self, step: TrackerStep) -> None:
+        d = step.path_cross_track_m
+        if d is None:
+            return
+        self.path_count += 1
+        self.sum_sq_path += d * d
+        self.max_path = max(self.max_path, abs(d))
+        if step.corner_outside_m is None:
+            self._corner_sign = self._corner_changes = 0
+            return
+        self.corner_overshoot = max(self.corner_overshoot or 0.0, step.corner_outside_m)
+        # Sign changes of the cross-track error near a corner, with a dead band against noise.
+        sign = 1 if d > SIGN_DEAD_BAND_M else -1 if d < -SIGN_DEAD_BAND_M else 0
+        if sign != 0:
+            if self._corner_sign != 0 and sign != self._corner_sign:
+                self._corner_changes += 1
+                self.max_sign_changes = max(self.max_sign_changes, self._corner_changes)
+            self._corner_sign = sign
 
     def metrics(self) -> Metrics:
         first, last = self.first, self.last
@@ -71,6 +108,12 @@ class MetricsAccumulator:
             "rms_cross_track_m": math.sqrt(self.sum_sq_cross / self.count),
             "duration_s": last.t_s - first.t_s,
             "steps": self.count,
+            "lateral_to_desired_rms_m": math.sqrt(self.sum_sq_cross / self.count),
+            "path_cross_track_rms_m": math.sqrt(self.sum_sq_path / self.path_count) if self.path_count else None,
+            "path_cross_track_max_m": self.max_path if self.path_count else None,
+            "corner_overshoot_m": self.corner_overshoot,
+            "corner_sign_changes_max": self.max_sign_changes if self.corner_overshoot is not None else None,
+            "peak_jerk_mps3": self.peak_jerk,
         }
 
 
@@ -81,7 +124,13 @@ def tracking_metrics(steps: Sequence[TrackerStep]) -> Metrics:
 
     Accelerations are per-step changes over the measured ``dt``; steps with
     ``dt = 0`` (the first) count in the per-step changes only.
-    ``rms_cross_track_m`` is the RMS of the lateral error ``e_L``.
+    ``rms_cross_track_m`` is the RMS of the lateral error ``e_L`` to the moving desired point
+    (its name kept from before; ``lateral_to_desired_rms_m`` is the same figure, named for what
+    it is). Against the path itself (the polyline or the curve), from the steps that carry it:
+    ``path_cross_track_rms_m``, ``path_cross_track_max_m``; ``corner_overshoot_m`` the farthest
+    the rover got outside a turn near a corner; ``corner_sign_changes_max`` the most times the
+    cross-track error changed sign (beyond a 1 cm dead band) about one corner (0 or 1: no
+    oscillation). ``peak_jerk_mps3`` the largest change of the commanded acceleration per second.
     """
     accumulator = MetricsAccumulator()
     for step in steps:

@@ -26,6 +26,15 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from service.tracking.control import desired_angular_velocity, desired_forward_velocity, start_ramp, stop_ramp
+from service.tracking.geometry import Polyline
+from service.tracking.speed_profile import (
+    ProfileLimits,
+    lead_factor,
+    planned_speed_mps,
+    smoothed_pieces,
+    smoothed_speed_mps,
+    turn_speed_limit_mps,
+)
 from service.tracking.types import Pose2D, require_finite
 
 
@@ -373,3 +382,138 @@ class WaypointPath:
         self._v_r = self.ramped_speed(t_s)
         finished = self.s_d_m >= self.length_m
         return DesiredState(self.pose_at(self.s_d_m), self._v_r, 0.0, finished, self.length_m - self.s_d_m)
+
+
+class PlannedWaypointPath(WaypointPath):
+    """A waypoint path whose desired posture respects the rover (an extension of section V,
+    see :mod:`service.tracking.speed_profile`): corners become arcs within
+    ``corner_tolerance_m``, ``v_r`` is planned from the rover's limits and lag, ``w_d = v_r kappa``.
+
+    The desired point's progress follows the rover's: it never falls behind the rover's closest
+    point on the smoothed path, its lead over it is at most ``max_lead_m``, and beyond
+    ``free_lead_m`` it slows (:func:`service.tracking.speed_profile.lead_factor`), so a rover that
+    lags (a slow actuator, a slope, a wheel slipping) is waited for rather than left behind.
+    The posture fed to (3) and the ``v_r, w_d`` fed to (27)-(28) are the only change.
+    """
+
+    kind = "waypoints"
+
+    def __init__(self, points: Sequence[tuple[float, float]], v0_mps: float, tau_s: float,
+                 limits: ProfileLimits, free_lead_m: float | None = None, max_lead_m: float | None = None) -> None:
+        super().__init__(points, v0_mps, tau_s, tau2_m=0.0)
+        self.limits = limits
+        self.polyline = Polyline(self.points)
+        self.pieces = smoothed_pieces(self.polyline, limits.corner_tolerance_m)
+        self.smooth_length_m = self.pieces[-1].s_end_m
+        self.caps_mps = [turn_speed_limit_mps(p.kappa_radpm, limits) for p in self.pieces]
+        # A rover that lags by T trails its desired point by about v0 T at cruise: that much is free.
+        lag_lead_m = 0.2 + limits.max_speed_mps * limits.actuator_lag_s
+        self.free_lead_m = free_lead_m if free_lead_m is not None else lag_lead_m
+        self.max_lead_m = max_lead_m if max_lead_m is not None else self.free_lead_m + 0.4
+        self.reset()
+
+    def reset(self) -> None:
+        super().reset()
+        self._piece = 0
+        self._robot_piece = 0
+        self._kappa = 0.0
+
+    def _piece_of(self, s_m: float, hint: int) -> int:
+        index = min(max(hint, 0), len(self.pieces) - 1)
+        while index + 1 < len(self.pieces) and self.pieces[index].s_end_m <= s_m:
+            index += 1
+        while index > 0 and self.pieces[index].s_start_m > s_m:
+            index -= 1
+        return index
+
+    def smooth_pose_at(self, s_m: float) -> tuple[Pose2D, float]:
+        """The posture on the smoothed path at arc length ``s_m``, and its curvature there."""
+        s_m = min(max(s_m, 0.0), self.smooth_length_m)
+        self._piece = self._piece_of(s_m, self._piece)
+        piece = self.pieces[self._piece]
+        x, y, theta = piece.pose_at(s_m - piece.s_start_m)
+        return Pose2D(x, y, theta), piece.kappa_radpm
+
+    def _project_robot_smooth(self, robot: Pose2D) -> None:
+        """The robot's closest point on the smoothed path, searched from its last piece on to
+        the one the desired point is in (a path that crosses itself is followed in order)."""
+        last = self._piece_of(self.s_d_m, self._piece)
+        best_sq, best_s, best_index = math.inf, self.s_robot_m, self._robot_piece
+        for index in range(self._robot_piece, max(last, self._robot_piece) + 1):
+            piece = self.pieces[index]
+            along = piece.closest_along_m(robot.x_m, robot.y_m)
+            x, y, _ = piece.pose_at(along)
+            distance_sq = (robot.x_m - x) ** 2 + (robot.y_m - y) ** 2
+            if distance_sq < best_sq:
+                best_sq, best_s, best_index = distance_sq, piece.s_start_m + along, index
+        self.s_robot_m, self._robot_piece = max(best_s, self.s_robot_m), best_index
+
+    def planned_speed(self, s_m: float) -> float:
+        return planned_speed_mps(s_m, self.pieces, self.caps_mps, self.smooth_length_m, self.limits)
+
+    def _next_kappa(self, ahead_m: float, dt_s: float) -> float:
+        """The desired curvature, one step on: toward the path's curvature ahead by half the distance
+        the turn rate takes to build up, no faster than the angular acceleration the profile plans
+        with allows at the desired speed (so the desired turn rate ramps, centred on the arc's ends)."""
+        alpha = self.limits.max_ang_accel_radps2
+        kappa_ahead = self.pieces[self._piece_of(ahead_m, self._piece)].kappa_radpm
+        if math.isfinite(alpha):
+            ramp_m = 0.5 * self._v_r * self._v_r * abs(kappa_ahead) / alpha
+            kappa_ahead = self.pieces[self._piece_of(min(ahead_m + ramp_m, self.smooth_length_m),
+                                                     self._piece)].kappa_radpm
+        kappa = kappa_ahead
+        if math.isfinite(alpha) and self._v_r > 1e-6:
+            max_change = alpha * dt_s / self._v_r
+            kappa = min(max(kappa, self._kappa - max_change), self._kappa + max_change)
+        return kappa
+
+    def remaining_from(self, robot: Pose2D) -> WaypointPath:
+        rest = super().remaining_from(robot)
+        return PlannedWaypointPath(rest.points, self.v0_mps, self.tau_s, self.limits, self.free_lead_m, self.max_lead_m)
+
+    def sample(self, t_s: float, robot: Pose2D) -> DesiredState:
+        dt_s = 0.0 if self._last_t_s is None else max(t_s - self._last_t_s, 0.0)
+        self._last_t_s = t_s
+        length = self.smooth_length_m
+        # The desired point moves on at the speed it had (explicit step), never behind the rover's
+        # closest point and never more than max_lead_m ahead of it.
+        self.s_d_m = min(length, self.s_d_m + self._v_r * dt_s)
+        self._project_robot_smooth(robot)
+        self.s_d_m = min(max(self.s_d_m, self.s_robot_m), self.s_robot_m + self.max_lead_m, length)
+        if min(length - self.s_d_m, length - self.s_robot_m) < self.END_SNAP_M:
+            self.s_d_m = length
+        lead = self.s_d_m - self.s_robot_m
+        # Speed and curvature are smoothed by a first-order lag and taken as far ahead as the lag
+        # delays them (the desired point's travel over smoothing_s).
+        smoothing_s = self.limits.speed_smoothing_s
+        ahead_m = min(self.s_d_m + self._v_r * smoothing_s, length)
+        target = (self.planned_speed(ahead_m) * start_ramp(t_s, self.tau_s)
+                  * lead_factor(lead, self.free_lead_m, self.max_lead_m))
+        self._v_r = smoothed_speed_mps(self._v_r, target, dt_s, smoothing_s)
+        self._kappa = self._next_kappa(self.s_d_m, dt_s)
+        pose, _ = self.smooth_pose_at(self.s_d_m)
+        finished = self.s_d_m >= length
+        return DesiredState(pose, self._v_r, self._v_r * self._kappa, finished, length - self.s_d_m)
+
+
+def reference_path(reference: Reference, spacing_m: float = 0.05) -> Polyline | None:
+    """The path a reference runs along, as a polyline: a waypoint path's own vertices; a
+    trajectory's curve sampled every ``spacing_m`` or so up to its end. None for an endless
+    trajectory (it has no path to measure against)."""
+    if isinstance(reference, WaypointPath):
+        return Polyline(reference.points)
+    if isinstance(reference, Trajectory) and reference.warp.duration_s is not None:
+        u_end = reference.warp.u(reference.warp.duration_s)
+        # The curve's speed per unit u bounds the spacing: sample finely, then drop near-duplicates.
+        n = 2000
+        points = [reference.curve.position(u_end * i / n) for i in range(n + 1)]
+        kept = [points[0]]
+        for point in points[1:-1]:
+            if math.dist(point, kept[-1]) >= spacing_m:
+                kept.append(point)
+        kept.append(points[-1])
+        try:
+            return Polyline(kept)
+        except ValueError:
+            return None
+    return None

@@ -46,3 +46,9 @@ class TrackerStep:
     #: The reference has reached its end.
     finished: bool
     controller: str
+    #: The signed distance of the pose to the path itself (the polyline or the curve, not the
+    #: moving desired point), positive to the right; None where the reference has no path.
+    path_cross_track_m: float | None = None
+    #: How far outside the turn the pose is while its closest point is near a corner (0 inside
+    #: it); None away from corners.
+    corner_outside_m: float | None = None

@@ -1,0 +1,131 @@
+"""Plane geometry of a path: a polyline, the rover's distance to it, and its corners.
+
+Used by the metrics (cross-track error against the path itself, not against the
+moving desired point), by the path-following baselines (pure pursuit, Stanley)
+and by the speed profile. Pure, no I/O.
+
+Signs follow local NED: a positive signed distance is to the right of the
+direction of travel, a positive turn is clockwise (to the right), like ``w``.
+"""
+
+from __future__ import annotations
+
+import bisect
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from service.tracking.types import require_finite, wrap_angle_rad
+
+
+@dataclass(frozen=True, slots=True)
+class Projection:
+    """The closest point of a path to a point."""
+
+    #: Arc length of the closest point.
+    s_m: float
+    #: Signed distance to the path: positive to the right of the direction of travel.
+    distance_m: float
+    segment: int
+    #: Heading of that segment.
+    heading_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class Corner:
+    """A vertex of a polyline where the direction turns."""
+
+    s_m: float
+    #: The heading change, positive clockwise (a right turn in NED).
+    turn_rad: float
+    x_m: float
+    y_m: float
+
+
+class Polyline:
+    """A polyline by its vertices (repeated vertices dropped), with arc length along it."""
+
+    def __init__(self, points: Sequence[tuple[float, float]]) -> None:
+        for index, (x, y) in enumerate(points):
+            require_finite(f"polyline point {index}", "x_m y_m", x, y)
+        distinct = [(float(p[0]), float(p[1])) for i, p in enumerate(points)
+                    if i == 0 or math.dist(p, points[i - 1]) > 1e-9]
+        if len(distinct) < 2:
+            raise ValueError("a polyline needs two distinct points")
+        self.points = distinct
+        self.lengths_m = [math.dist(a, b) for a, b in itertools.pairwise(distinct)]
+        self.starts_m = list(itertools.accumulate([0.0, *self.lengths_m[:-1]]))
+        self.headings_rad = [math.atan2(b[1] - a[1], b[0] - a[0]) for a, b in itertools.pairwise(distinct)]
+        self.length_m = sum(self.lengths_m)
+
+    def segment_of(self, s_m: float) -> int:
+        return min(max(bisect.bisect_right(self.starts_m, s_m) - 1, 0), len(self.lengths_m) - 1)
+
+    def point_at(self, s_m: float) -> tuple[float, float, float]:
+        """``(x, y, heading)`` at arc length ``s_m`` (clamped to the path)."""
+        s_m = min(max(s_m, 0.0), self.length_m)
+        index = self.segment_of(s_m)
+        (ax, ay), heading = self.points[index], self.headings_rad[index]
+        along = min(s_m - self.starts_m[index], self.lengths_m[index])
+        return ax + along * math.cos(heading), ay + along * math.sin(heading), heading
+
+    def project(self, x_m: float, y_m: float, near_s_m: float | None = None, window_m: float = math.inf) -> Projection:
+        """The closest point of the path to ``(x, y)``; only among the segments within
+        ``window_m`` of arc length from ``near_s_m`` when given (a path that crosses itself
+        is then followed in order)."""
+        first, last = 0, len(self.lengths_m) - 1
+        if near_s_m is not None and math.isfinite(window_m):
+            first, last = self.segment_of(near_s_m - window_m), self.segment_of(near_s_m + window_m)
+        best: Projection | None = None
+        best_sq = math.inf
+        for index in range(first, last + 1):
+            (ax, ay), length, heading = self.points[index], self.lengths_m[index], self.headings_rad[index]
+            ux, uy = math.cos(heading), math.sin(heading)
+            along = min(max((x_m - ax) * ux + (y_m - ay) * uy, 0.0), length)
+            dx, dy = x_m - ax - along * ux, y_m - ay - along * uy
+            distance_sq = dx * dx + dy * dy
+            if distance_sq < best_sq:
+                best_sq = distance_sq
+                side = ux * dy - uy * dx
+                sign = 1.0 if side >= 0.0 else -1.0
+                best = Projection(self.starts_m[index] + along, sign * math.sqrt(distance_sq), index, heading)
+        assert best is not None
+        return best
+
+    def corners(self, min_turn_rad: float = math.radians(10.0)) -> list[Corner]:
+        """The vertices where the heading turns by at least ``min_turn_rad``."""
+        found = []
+        for index in range(1, len(self.headings_rad)):
+            turn = wrap_angle_rad(self.headings_rad[index] - self.headings_rad[index - 1])
+            if abs(turn) >= min_turn_rad:
+                x, y = self.points[index]
+                found.append(Corner(self.starts_m[index], turn, x, y))
+        return found
+
+
+class PathTracker:
+    """The rover's closest point on a polyline followed step by step (a window of arc length
+    about the last one, after a first global search), and the figures of how it keeps to it:
+    the signed cross-track error, and the overshoot past each corner (how far outside the
+    turn the rover gets while its closest point is within ``corner_zone_m`` of the corner)."""
+
+    def __init__(self, path: Polyline, window_m: float = 3.0, corner_zone_m: float = 1.5) -> None:
+        self.path = path
+        self.window_m = window_m
+        self.corner_zone_m = corner_zone_m
+        self.corners = path.corners()
+        self.s_m: float | None = None
+
+    def project(self, x_m: float, y_m: float) -> Projection:
+        projection = self.path.project(x_m, y_m, self.s_m, self.window_m)
+        self.s_m = projection.s_m
+        return projection
+
+    def corner_overshoot_m(self, projection: Projection) -> tuple[int, float] | None:
+        """``(corner index, distance outside its turn)`` when the closest point is near a corner."""
+        for index, corner in enumerate(self.corners):
+            if abs(projection.s_m - corner.s_m) <= self.corner_zone_m:
+                outside = -math.copysign(1.0, corner.turn_rad) * projection.distance_m
+                return index, max(outside, 0.0)
+        return None

@@ -1,0 +1,248 @@
+"""A reference that respects the rover: the geometry and the speed the desired posture is given.
+
+This is an extension of the paper, not the paper. Section V moves the desired point along the
+polyline at ``v_r = v0 (1 - exp(-t/tau)) (1 - exp(-s/tau2))`` whatever the rover can do, and its
+heading jumps at each corner: at speed the rover then swings past the corner and trails the
+desired point. Equations (27)-(30) stay the control law; what they are given changes:
+
+1. **The posture** (``P_d`` of (3), fed to (27)-(30)): each corner is replaced by a circular arc
+   (:func:`fillet_radius_m`) whose farthest point from the corner is ``corner_tolerance_m``,
+   so ``theta_d`` turns continuously and the corner is cut by at most that much.
+2. **The desired speed** (``v_r`` of (27)-(28)): the largest speed at which the rover can stay
+   on the smoothed path, from its limits: on an arc, its turn rate, wheel speed and the time its
+   turn rate takes to build up (angular acceleration and actuator lag,
+   :func:`turn_speed_limit_mps`); before an arc and before the goal, a braking curve that starts
+   early by the actuator's lag (:func:`braking_speed_mps`); after an arc, the acceleration
+   limit (:func:`accelerating_speed_mps`). The start ramp ``1 - exp(-t/tau)`` of III-A stays;
+   the lag-aware braking curve replaces the stop ramp ``1 - exp(-s/tau2)``.
+3. **The desired turn rate** (``w_d`` of (28)): ``w_d = v_r kappa``, ``kappa`` the curvature
+   of the smoothed path at the desired point (0 on the straights, as in section V).
+4. **The desired point's progress**: its lead over the rover's closest point on the path is
+   bounded (see :class:`service.tracking.paths.PlannedWaypointPath`).
+
+Pure functions of numbers, one per step; the limits planned with are a margin below the rover's
+own, so the controller keeps room for its corrections.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from service.tracking.geometry import Polyline
+from service.tracking.limits import RoverLimits
+from service.tracking.types import wrap_angle_rad
+
+
+@dataclass(frozen=True, slots=True)
+class ProfileLimits:
+    """The limits the desired speed is planned with (SI; inf for none)."""
+
+    max_speed_mps: float
+    max_turn_rate_radps: float
+    #: Largest wheel rim speed, m/s.
+    max_wheel_rim_mps: float
+    track_width_m: float
+    max_accel_mps2: float
+    max_ang_accel_radps2: float
+    #: The actuator's lag: how long after a command the rover's speed follows it (first-order).
+    actuator_lag_s: float = 0.0
+    #: The farthest the smoothed path may pass from a corner.
+    corner_tolerance_m: float = 0.05
+    #: The desired speed and curvature pass a first-order lag of this time constant, so that
+    #: the desired acceleration and turn rate have no steps (a bounded jerk); they are taken
+    #: this much time ahead along the path, so the lag does not delay them.
+    speed_smoothing_s: float = 0.2
+
+    @staticmethod
+    def from_rover(limits: RoverLimits, v0_mps: float, actuator_lag_s: float, corner_tolerance_m: float,
+                   margin: float = 0.8) -> ProfileLimits:
+        """The rover's limits times ``margin`` (speed also capped at the cruise speed ``v0``)."""
+        return ProfileLimits(
+            max_speed_mps=min(v0_mps, limits.max_speed_mps),
+            max_turn_rate_radps=margin * limits.max_turn_rate_radps,
+            max_wheel_rim_mps=margin * limits.max_wheel_speed_radps * limits.wheel_radius_m,
+            track_width_m=limits.track_width_m,
+            max_accel_mps2=margin * limits.max_accel_mps2,
+            max_ang_accel_radps2=margin * limits.max_ang_accel_radps2,
+            actuator_lag_s=actuator_lag_s, corner_tolerance_m=corner_tolerance_m)
+
+
+# --- 1. the posture: corners become arcs -------------------------------------------------------
+
+
+def fillet_radius_m(turn_rad: float, tolerance_m: float, room_m: float) -> float:
+    """The radius of the arc that replaces a corner turning by ``turn_rad``.
+
+    An arc of radius ``r`` tangent to both legs passes ``r (1/cos(turn/2) - 1)`` from the corner
+    and starts ``r tan(turn/2)`` before it; the first must stay within ``tolerance_m``, the second
+    within ``room_m`` (the share of the legs this corner may use).
+    """
+    half = 0.5 * abs(turn_rad)
+    if half < 1e-9:
+        return math.inf
+    by_tolerance = tolerance_m / (1.0 / math.cos(half) - 1.0)
+    by_room = room_m / math.tan(half)
+    return max(min(by_tolerance, by_room), 1e-3)
+
+
+@dataclass(frozen=True, slots=True)
+class Piece:
+    """A straight (``kappa = 0``) or an arc of the smoothed path, by where it starts."""
+
+    s_start_m: float
+    length_m: float
+    x_m: float
+    y_m: float
+    heading_rad: float
+    #: Signed curvature d(theta)/ds, 1/m: positive turns clockwise (right) in NED.
+    kappa_radpm: float
+
+    @property
+    def s_end_m(self) -> float:
+        return self.s_start_m + self.length_m
+
+    def pose_at(self, along_m: float) -> tuple[float, float, float]:
+        """``(x, y, theta)`` at ``along_m`` from this piece's start."""
+        theta0, k = self.heading_rad, self.kappa_radpm
+        if k == 0.0:
+            return self.x_m + along_m * math.cos(theta0), self.y_m + along_m * math.sin(theta0), theta0
+        theta = theta0 + k * along_m
+        # Centre at p0 + (1/k)(-sin theta0, cos theta0); the point at (1/k)(sin theta, -cos theta) from it.
+        return (self.x_m + (math.sin(theta) - math.sin(theta0)) / k,
+                self.y_m + (math.cos(theta0) - math.cos(theta)) / k, theta)
+
+    def closest_along_m(self, x_m: float, y_m: float) -> float:
+        """Where on this piece the point ``(x, y)`` is closest (clamped to the piece)."""
+        theta0, k = self.heading_rad, self.kappa_radpm
+        if k == 0.0:
+            along = (x_m - self.x_m) * math.cos(theta0) + (y_m - self.y_m) * math.sin(theta0)
+        else:
+            cx, cy = self.x_m - math.sin(theta0) / k, self.y_m + math.cos(theta0) / k
+            phi = math.atan2(y_m - cy, x_m - cx)
+            theta = phi + math.pi / 2.0 if k > 0.0 else phi - math.pi / 2.0
+            sweep = wrap_angle_rad(theta - theta0)
+            along = sweep / k
+            if along < -0.5 * self.length_m:  # wrapped the wrong way round a short arc
+                along += 2.0 * math.pi / abs(k)
+        return min(max(along, 0.0), self.length_m)
+
+
+def smoothed_pieces(polyline: Polyline, tolerance_m: float) -> list[Piece]:
+    """The polyline with each corner replaced by its arc (:func:`fillet_radius_m`); an inner
+    leg is shared between its two corners, the first and last legs belong to their one corner."""
+    points, headings, lengths = polyline.points, polyline.headings_rad, polyline.lengths_m
+    n_legs = len(lengths)
+    turns = [wrap_angle_rad(headings[i] - headings[i - 1]) for i in range(1, n_legs)]
+    tangents: list[float] = []
+    radii: list[float] = []
+    for i, turn in enumerate(turns, start=1):
+        room_in = lengths[i - 1] * (1.0 if i == 1 else 0.5)
+        room_out = lengths[i] * (1.0 if i == n_legs - 1 else 0.5)
+        radius = fillet_radius_m(turn, tolerance_m, min(room_in, room_out) * 0.999)
+        radii.append(radius)
+        tangents.append(0.0 if math.isinf(radius) else radius * math.tan(0.5 * abs(turn)))
+    pieces: list[Piece] = []
+    s = 0.0
+    for leg in range(n_legs):
+        cut_start = tangents[leg - 1] if leg > 0 else 0.0
+        cut_end = tangents[leg] if leg < n_legs - 1 else 0.0
+        (ax, ay), heading = points[leg], headings[leg]
+        length = max(lengths[leg] - cut_start - cut_end, 0.0)
+        if length > 0.0:
+            pieces.append(Piece(s, length, ax + cut_start * math.cos(heading), ay + cut_start * math.sin(heading),
+                                heading, 0.0))
+            s += length
+        if leg < n_legs - 1 and tangents[leg] > 0.0:
+            turn, radius = turns[leg], radii[leg]
+            bx, by = points[leg + 1]
+            start_x, start_y = bx - tangents[leg] * math.cos(heading), by - tangents[leg] * math.sin(heading)
+            arc_length = radius * abs(turn)
+            pieces.append(Piece(s, arc_length, start_x, start_y, heading, math.copysign(1.0 / radius, turn)))
+            s += arc_length
+    return pieces
+
+
+# --- 2. the desired speed -----------------------------------------------------------------------
+
+
+def turn_speed_limit_mps(kappa_radpm: float, limits: ProfileLimits) -> float:
+    """The largest speed along a curvature ``kappa`` the rover can keep to:
+
+    - its turn rate: ``v |kappa| <= w_max``;
+    - its faster wheel (25)-(26): ``v (1 + D_w |kappa| / 2) <= rim speed``;
+    - the turn rate ``v |kappa|`` has to build up, at ``alpha`` after the actuator's lag ``T``:
+      meanwhile the rover runs on straight for about ``v (T + v |kappa| / (2 alpha))``; keep that
+      within half the arc's radius: ``(|kappa|/(2 alpha)) v^2 + T v <= 1 / (2 |kappa|)``.
+    """
+    k = abs(kappa_radpm)
+    speed = limits.max_speed_mps
+    if k == 0.0:
+        return speed
+    speed = min(speed, limits.max_turn_rate_radps / k,
+                limits.max_wheel_rim_mps / (1.0 + 0.5 * limits.track_width_m * k))
+    a = k / (2.0 * limits.max_ang_accel_radps2) if math.isfinite(limits.max_ang_accel_radps2) else 0.0
+    b, c = limits.actuator_lag_s, 0.5 / k
+    if a > 0.0:
+        speed = min(speed, (-b + math.sqrt(b * b + 4.0 * a * c)) / (2.0 * a))
+    elif b > 0.0:
+        speed = min(speed, c / b)
+    return speed
+
+
+def braking_speed_mps(distance_m: float, v_end_mps: float, accel_mps2: float, lag_s: float) -> float:
+    """The largest speed from which the rover is down to ``v_end`` within ``distance_m``,
+    braking at ``accel`` after its actuator's lag ``T``: ``v T + (v^2 - v_end^2) / (2 a) <= d``,
+    so ``v = -a T + sqrt(a^2 T^2 + 2 a d + v_end^2)``."""
+    d = max(distance_m, 0.0)
+    if math.isinf(accel_mps2):
+        return math.inf if lag_s == 0.0 else v_end_mps + d / lag_s
+    aT = accel_mps2 * lag_s
+    return -aT + math.sqrt(aT * aT + 2.0 * accel_mps2 * d + v_end_mps * v_end_mps)
+
+
+def accelerating_speed_mps(distance_m: float, v_start_mps: float, accel_mps2: float) -> float:
+    """The fastest the rover can be ``distance_m`` after a point it passed at ``v_start``:
+    ``sqrt(v_start^2 + 2 a d)``."""
+    if math.isinf(accel_mps2):
+        return math.inf
+    return math.sqrt(v_start_mps * v_start_mps + 2.0 * accel_mps2 * max(distance_m, 0.0))
+
+
+def planned_speed_mps(s_m: float, pieces: Sequence[Piece], caps_mps: Sequence[float], length_m: float,
+                      limits: ProfileLimits) -> float:
+    """The desired speed at arc length ``s_m``: its own piece's cap, the braking curve to every
+    slower piece ahead and to the stop at ``length_m``, the acceleration from every slower
+    piece behind."""
+    a, lag = limits.max_accel_mps2, limits.actuator_lag_s
+    speed = braking_speed_mps(length_m - s_m, 0.0, a, lag)
+    for piece, cap in zip(pieces, caps_mps, strict=True):
+        if piece.s_end_m <= s_m:
+            speed = min(speed, accelerating_speed_mps(s_m - piece.s_end_m, cap, a))
+        elif piece.s_start_m <= s_m:
+            speed = min(speed, cap)
+        else:
+            speed = min(speed, braking_speed_mps(piece.s_start_m - s_m, cap, a, lag))
+    return max(speed, 0.0)
+
+
+def smoothed_speed_mps(previous_mps: float, target_mps: float, dt_s: float, smoothing_s: float) -> float:
+    """One exact step of the first-order lag on the desired speed: toward ``target`` by
+    ``1 - exp(-dt / smoothing)`` of the way."""
+    if smoothing_s <= 0.0:
+        return target_mps
+    return previous_mps + (target_mps - previous_mps) * (1.0 - math.exp(-dt_s / smoothing_s))
+
+
+# --- 4. the desired point's lead ----------------------------------------------------------------
+
+
+def lead_factor(lead_m: float, free_lead_m: float, max_lead_m: float) -> float:
+    """How much of the planned speed the desired point takes: all of it while it leads the
+    rover's closest point by up to ``free_lead_m``, none at ``max_lead_m``, linear between."""
+    if lead_m <= free_lead_m:
+        return 1.0
+    if lead_m >= max_lead_m:
+        return 0.0
+    return (max_lead_m - lead_m) / (max_lead_m - free_lead_m)
