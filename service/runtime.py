@@ -50,6 +50,16 @@ from service.tracking.types import DriveCommand, NonFiniteInputError, Pose2D, Po
 log = logging.getLogger("neurotrack.runtime")
 
 
+#: The rover is at rest below these measured speeds (noise of an EKF's velocity stays under them).
+REST_SPEED_MPS = 0.03
+REST_TURN_RADPS = 0.05
+
+
+def at_rest(twist: Twist2D) -> bool:
+    """The rover's measured speed and turn rate are below :data:`REST_SPEED_MPS`, :data:`REST_TURN_RADPS`."""
+    return abs(twist.v_mps) < REST_SPEED_MPS and abs(twist.w_radps) < REST_TURN_RADPS
+
+
 class State(enum.Enum):
     WAITING = "waiting"
     ARMING = "arming"
@@ -108,6 +118,8 @@ class ControlLoop:
         self.schedule = FixedRateSchedule(self.period_s, clock, self.notifier)
         self.failsafes = FailsafeMonitor(config, pose_source, actuator, self.telemetry, lambda: self._last_command)
         self._metrics = MetricsAccumulator()
+        self._goal: Pose2D | None = None
+        self._rest_distance_m: float | None = None
         self._last_feedback_s: float | None = None
 
     # --- the public face ----------------------------------------------------------
@@ -195,6 +207,7 @@ class ControlLoop:
         """Track until something ends it."""
         t0 = self.clock()
         finished_at: float | None = None
+        self._goal = tracker.reference.goal
         self.schedule.restart(t0)
         while True:
             now = await self.schedule.wait_for_deadline()
@@ -217,8 +230,15 @@ class ControlLoop:
                 finished_at = now if finished_at is None else finished_at
                 goal = tracker.reference.goal
                 distance_m = math.hypot(goal.x_m - sample.pose.x_m, goal.y_m - sample.pose.y_m)
-                if distance_m < self.config.control.goal_tolerance_m:
-                    return Ending(f"path finished ({distance_m:.3f} m from the goal)", "finished")
+                # Done when the rover is at rest by its own measurement (not by the command: an
+                # actuator that lags still moves after a zero command) within the tolerance.
+                if distance_m < self.config.control.goal_tolerance_m and at_rest(sample.twist):
+                    return Ending(f"path finished ({distance_m:.3f} m from the goal, at rest)", "finished")
+                if (distance_m < self.config.control.goal_tolerance_m
+                        and now - finished_at > self.config.control.finish_timeout_s):
+                    return Ending(f"path finished ({distance_m:.3f} m from the goal; not at rest after "
+                                  f"{self.config.control.finish_timeout_s:.0f} s: "
+                                  f"{sample.twist.v_mps:.2f} m/s measured)", "finished")
                 if now - finished_at > self.config.control.finish_timeout_s:
                     return Ending(f"path finished but the rover is still {distance_m:.2f} m from the goal "
                                   f"after {self.config.control.finish_timeout_s:.0f} s (a rover beside its goal "
@@ -242,9 +262,27 @@ class ControlLoop:
             self._send(target.v_mps, target.w_radps, now)
             self._record_feedback()
         self._send(0.0, 0.0, self.clock())
+        await self._wait_at_rest(started)
         await self._disarm()
         self._transition(State.IDLE, f"stopped: {cause}")
         self._finish(EXIT_FAILSAFE if ending.kind == "failsafe" else EXIT_OK, cause)
+
+    async def _wait_at_rest(self, started: float) -> None:
+        """Hold zero until the rover measures itself at rest (its actuator lags the command), so that
+        what follows (disarm, HOLD on an autopilot) comes after the stop; then note where it rests."""
+        while True:
+            sample = self.pose_source.latest()
+            if sample is None or at_rest(sample.twist) or self.pose_source.fault() is not None:
+                break
+            now = await self.schedule.wait_for_deadline()
+            if now - started > self.config.failsafe.stop_timeout_s:
+                log.warning("the rover still moves %.1f s after the stop began", now - started)
+                break
+            self._send(0.0, 0.0, now)
+            self._record_feedback()
+        sample = self.pose_source.latest()
+        if sample is not None and self._goal is not None:
+            self._rest_distance_m = math.hypot(self._goal.x_m - sample.pose.x_m, self._goal.y_m - sample.pose.y_m)
 
     # --- pieces -----------------------------------------------------------------------
 
@@ -345,6 +383,8 @@ class ControlLoop:
         self.summary.ended_by = ended_by
         if self._metrics.count:
             self.summary.metrics = self._metrics.metrics()
+            # Where the rover came to rest, measured after the stop (None if it never got there).
+            self.summary.metrics["rest_distance_m"] = self._rest_distance_m
 
 
 async def run_until_done(loop: ControlLoop, background: list[Coroutine[Any, Any, None]]) -> RunSummary:

@@ -174,13 +174,28 @@ def test_an_unwritable_log_directory_is_refused_at_start_when_recording_must_wor
 
 
 def test_a_rover_left_beside_its_goal_ends_the_run_with_the_distance_named() -> None:
-    # A 90-degree corner 1 m before the stop: the rover cuts it, and at the stop
-    # no forward speed is left to close the lateral error.
+    # The paper's profile on a 90-degree corner 1 m before the stop: the rover cuts it, and at
+    # the stop no forward speed is left to close the lateral error.
     summary, observer, config = run(straight_config(control={
-        "path": {"kind": "waypoints", "points": [[0.0, 0.0], [2.0, 0.0], [2.0, 1.0]], "v0_mps": 0.6},
+        "path": {"kind": "waypoints", "points": [[0.0, 0.0], [2.0, 0.0], [2.0, 1.0]], "v0_mps": 0.6,
+                 "profile": "paper"},
         "finish_timeout_s": 3.0}))
     assert summary.exit_code == 1
     assert any("m from the goal after 3 s" in cause for cause in summary.failsafes), summary.failsafes
+    assert_commands_within_acceleration_limits(observer, config)
+
+
+def test_the_planned_profile_brings_the_rover_to_rest_at_a_goal_just_after_a_corner() -> None:
+    # The same path with the default profile: it slows for the corner and keeps to it, so the
+    # rover reaches the goal and the run ends with it at rest there.
+    summary, observer, config = run(straight_config(control={
+        "path": {"kind": "waypoints", "points": [[0.0, 0.0], [2.0, 0.0], [2.0, 1.0]], "v0_mps": 0.6},
+        "finish_timeout_s": 3.0}))
+    assert summary.exit_code == 0, summary.failsafes
+    assert "at rest" in summary.ended_by
+    assert summary.metrics is not None
+    rest = summary.metrics["rest_distance_m"]
+    assert isinstance(rest, float) and rest < config.control.goal_tolerance_m
     assert_commands_within_acceleration_limits(observer, config)
 
 
