@@ -28,12 +28,13 @@ from typing import Any, Protocol
 from service.tracking.control import desired_angular_velocity, desired_forward_velocity, start_ramp, stop_ramp
 from service.tracking.geometry import Polyline
 from service.tracking.speed_profile import (
+    CornerPiece,
     ProfileLimits,
+    corner_speed_mps,
     lead_factor,
     planned_speed_mps,
     smoothed_pieces,
     smoothed_speed_mps,
-    turn_speed_limit_mps,
 )
 from service.tracking.types import Pose2D, require_finite
 
@@ -403,9 +404,9 @@ class PlannedWaypointPath(WaypointPath):
         super().__init__(points, v0_mps, tau_s, tau2_m=0.0)
         self.limits = limits
         self.polyline = Polyline(self.points)
-        self.pieces = smoothed_pieces(self.polyline, limits.corner_tolerance_m)
+        self.pieces = smoothed_pieces(self.polyline, limits)
         self.smooth_length_m = self.pieces[-1].s_end_m
-        self.caps_mps = [turn_speed_limit_mps(p.kappa_radpm, limits) for p in self.pieces]
+        self.caps_mps = [corner_speed_mps(p.kappa_radpm, limits) for p in self.pieces]
         # A rover that lags by T trails its desired point by about v0 T at cruise: that much is free.
         lag_lead_m = 0.2 + limits.max_speed_mps * limits.actuator_lag_s
         self.free_lead_m = free_lead_m if free_lead_m is not None else lag_lead_m
@@ -432,7 +433,8 @@ class PlannedWaypointPath(WaypointPath):
         self._piece = self._piece_of(s_m, self._piece)
         piece = self.pieces[self._piece]
         x, y, theta = piece.pose_at(s_m - piece.s_start_m)
-        return Pose2D(x, y, theta), piece.kappa_radpm
+        kappa = piece.kappa_at(s_m - piece.s_start_m) if isinstance(piece, CornerPiece) else piece.kappa_radpm
+        return Pose2D(x, y, theta), kappa
 
     def _project_robot_smooth(self, robot: Pose2D) -> None:
         """The robot's closest point on the smoothed path, searched from its last piece on to
@@ -450,22 +452,6 @@ class PlannedWaypointPath(WaypointPath):
 
     def planned_speed(self, s_m: float) -> float:
         return planned_speed_mps(s_m, self.pieces, self.caps_mps, self.smooth_length_m, self.limits)
-
-    def _next_kappa(self, ahead_m: float, dt_s: float) -> float:
-        """The desired curvature, one step on: toward the path's curvature ahead by half the distance
-        the turn rate takes to build up, no faster than the angular acceleration the profile plans
-        with allows at the desired speed (so the desired turn rate ramps, centred on the arc's ends)."""
-        alpha = self.limits.max_ang_accel_radps2
-        kappa_ahead = self.pieces[self._piece_of(ahead_m, self._piece)].kappa_radpm
-        if math.isfinite(alpha):
-            ramp_m = 0.5 * self._v_r * self._v_r * abs(kappa_ahead) / alpha
-            kappa_ahead = self.pieces[self._piece_of(min(ahead_m + ramp_m, self.smooth_length_m),
-                                                     self._piece)].kappa_radpm
-        kappa = kappa_ahead
-        if math.isfinite(alpha) and self._v_r > 1e-6:
-            max_change = alpha * dt_s / self._v_r
-            kappa = min(max(kappa, self._kappa - max_change), self._kappa + max_change)
-        return kappa
 
     def remaining_from(self, robot: Pose2D) -> WaypointPath:
         rest = super().remaining_from(robot)
@@ -487,10 +473,12 @@ class PlannedWaypointPath(WaypointPath):
         # delays them (the desired point's travel over smoothing_s).
         smoothing_s = self.limits.speed_smoothing_s
         ahead_m = min(self.s_d_m + self._v_r * smoothing_s, length)
-        target = (self.planned_speed(ahead_m) * start_ramp(t_s, self.tau_s)
+        # (Ahead for a slowing, not for a speeding up: the rover leaves a corner's curve first.)
+        target = (min(self.planned_speed(ahead_m), self.planned_speed(self.s_d_m)) * start_ramp(t_s, self.tau_s)
                   * lead_factor(lead, self.free_lead_m, self.max_lead_m))
         self._v_r = smoothed_speed_mps(self._v_r, target, dt_s, smoothing_s)
-        self._kappa = self._next_kappa(self.s_d_m, dt_s)
+        # w_d = v_r kappa, kappa taken the actuator's lag ahead: the rover turns when the posture does.
+        _, self._kappa = self.smooth_pose_at(min(self.s_d_m + self._v_r * self.limits.actuator_lag_s, length))
         pose, _ = self.smooth_pose_at(self.s_d_m)
         finished = self.s_d_m >= length
         return DesiredState(pose, self._v_r, self._v_r * self._kappa, finished, length - self.s_d_m)

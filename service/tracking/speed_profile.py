@@ -129,45 +129,177 @@ class Piece:
         return min(max(along, 0.0), self.length_m)
 
 
-def smoothed_pieces(polyline: Polyline, tolerance_m: float) -> list[Piece]:
-    """The polyline with each corner replaced by its arc (:func:`fillet_radius_m`); an inner
-    leg is shared between its two corners, the first and last legs belong to their one corner."""
+@dataclass(frozen=True, slots=True)
+class CornerPiece:
+    """A corner turned along a curve whose curvature ramps linearly up to ``kappa_peak``, holds,
+    and ramps down (clothoid transitions around a circular arc), so that ``w_d = v kappa`` rises
+    no faster than the angular acceleration allows. Sampled every ``ds_m`` from its start."""
+
+    s_start_m: float
+    length_m: float
+    xs: tuple[float, ...]
+    ys: tuple[float, ...]
+    thetas: tuple[float, ...]
+    kappas: tuple[float, ...]
+    ds_m: float
+    #: The largest curvature along it (signed like the turn).
+    kappa_radpm: float
+
+    @property
+    def s_end_m(self) -> float:
+        return self.s_start_m + self.length_m
+
+    def _index(self, along_m: float) -> tuple[int, float]:
+        position = min(max(along_m, 0.0), self.length_m) / self.ds_m
+        index = min(int(position), len(self.xs) - 2)
+        return index, position - index
+
+    def pose_at(self, along_m: float) -> tuple[float, float, float]:
+        i, f = self._index(along_m)
+        return (self.xs[i] + f * (self.xs[i + 1] - self.xs[i]), self.ys[i] + f * (self.ys[i + 1] - self.ys[i]),
+                self.thetas[i] + f * (self.thetas[i + 1] - self.thetas[i]))
+
+    def kappa_at(self, along_m: float) -> float:
+        i, f = self._index(along_m)
+        return self.kappas[i] + f * (self.kappas[i + 1] - self.kappas[i])
+
+    def closest_along_m(self, x_m: float, y_m: float) -> float:
+        best, best_sq = 0, math.inf
+        for i, (px, py) in enumerate(zip(self.xs, self.ys, strict=True)):
+            d_sq = (px - x_m) ** 2 + (py - y_m) ** 2
+            if d_sq < best_sq:
+                best, best_sq = i, d_sq
+        return best * self.ds_m
+
+
+def corner_curvature(s_m: float, kappa_peak: float, transition_m: float, arc_m: float) -> float:
+    """The curvature ``s_m`` into a corner: a linear ramp over ``transition_m``, ``arc_m`` at the
+    peak, a linear ramp down."""
+    if transition_m > 0.0 and s_m < transition_m:
+        return kappa_peak * s_m / transition_m
+    if s_m <= transition_m + arc_m:
+        return kappa_peak
+    return kappa_peak * max(1.0 - (s_m - transition_m - arc_m) / transition_m, 0.0) if transition_m > 0.0 else 0.0
+
+
+def integrate_corner(turn_rad: float, kappa_peak: float, transition_m: float,
+                     samples: int) -> tuple[list[float], list[float], list[float], list[float], float]:
+    """The corner's curve from its entry (origin, heading 0): ``xs, ys, thetas, kappas`` every
+    ``ds``, and ``ds``. The ramps each turn by ``kappa transition / 2``, the arc by the rest."""
+    turn = abs(turn_rad)
+    transition_m = min(transition_m, turn / kappa_peak)
+    arc_m = turn / kappa_peak - transition_m
+    length_m = 2.0 * transition_m + arc_m
+    ds = length_m / samples
+    sign = 1.0 if turn_rad > 0.0 else -1.0
+    xs, ys, thetas, kappas = [0.0], [0.0], [0.0], [0.0]
+    for k in range(1, samples + 1):
+        k_mid = sign * corner_curvature((k - 0.5) * ds, kappa_peak, transition_m, arc_m)
+        theta_mid = thetas[-1] + 0.5 * k_mid * ds
+        xs.append(xs[-1] + ds * math.cos(theta_mid))
+        ys.append(ys[-1] + ds * math.sin(theta_mid))
+        thetas.append(thetas[-1] + k_mid * ds)
+        kappas.append(sign * corner_curvature(k * ds, kappa_peak, transition_m, arc_m))
+    return xs, ys, thetas, kappas, ds
+
+
+def corner_fit(turn_rad: float, xs: list[float], ys: list[float]) -> tuple[float, float]:
+    """``(T, deviation)``: how far before the vertex the corner's curve starts (the legs meet at
+    the vertex), and the farthest it passes from the vertex (at its middle, by symmetry)."""
+    ex, ey = xs[-1], ys[-1]
+    # The outgoing leg through the curve's end meets the incoming one (y = 0) at the vertex.
+    vx = ex - ey / math.tan(turn_rad)
+    deviation = min(math.hypot(x - vx, y) for x, y in zip(xs, ys, strict=True))
+    return vx, deviation
+
+
+def corner_speed_mps(kappa_peak: float, limits: ProfileLimits) -> float:
+    """The speed through a corner of peak curvature ``kappa``: :func:`turn_speed_limit_mps`
+    without the ramp-up term (the transitions give the turn rate its time)."""
+    return turn_speed_limit_mps(kappa_peak, limits, ramp=False)
+
+
+def transition_length_m(kappa_peak: float, speed_mps: float, limits: ProfileLimits) -> float:
+    """The ramp length over which ``w = v kappa`` rises at the planned angular acceleration:
+    ``v^2 kappa / alpha`` (at least a centimetre)."""
+    if math.isinf(limits.max_ang_accel_radps2):
+        return 0.01
+    return max(speed_mps * speed_mps * kappa_peak / limits.max_ang_accel_radps2, 0.01)
+
+
+def corner_piece(turn_rad: float, room_m: float, limits: ProfileLimits) -> tuple[float, float, float, list[float],
+                                                                                 list[float], list[float],
+                                                                                 list[float], float]:
+    """The gentlest corner curve (the smallest peak curvature, so the fastest) that passes within
+    ``corner_tolerance_m`` of the vertex and starts no more than ``room_m`` before it. Bisection
+    on the peak curvature: both the deviation and the room taken shrink as it grows.
+    Returns ``kappa_peak, T, speed, xs, ys, thetas, kappas, ds``."""
+    def fit(kappa: float, samples: int) -> tuple[float, float, float, tuple[list[float], list[float], list[float],
+                                                                              list[float], float]]:
+        speed = corner_speed_mps(kappa, limits)
+        curve = integrate_corner(turn_rad, kappa, transition_length_m(kappa, speed, limits), samples)
+        T, deviation = corner_fit(turn_rad, curve[0], curve[1])
+        return T, deviation, speed, curve
+
+    lo, hi = math.log(abs(turn_rad) / (4.0 * max(room_m, 1e-3))), math.log(1e3)
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        T, deviation, _, _ = fit(math.exp(mid), 200)
+        if deviation <= limits.corner_tolerance_m and room_m >= T:
+            hi = mid
+        else:
+            lo = mid
+    kappa = math.exp(hi)
+    samples = max(200, int(abs(turn_rad) / kappa / 0.005) + 1)
+    T, _, speed, (xs, ys, thetas, kappas, ds) = fit(kappa, min(samples, 5000))
+    return kappa, T, speed, xs, ys, thetas, kappas, ds
+
+
+PathPiece = Piece | CornerPiece
+
+
+def smoothed_pieces(polyline: Polyline, limits: ProfileLimits) -> list[PathPiece]:
+    """The polyline with each corner replaced by its curve (:func:`corner_piece`); an inner leg
+    is shared between its two corners, the first and last legs belong to their one corner."""
     points, headings, lengths = polyline.points, polyline.headings_rad, polyline.lengths_m
     n_legs = len(lengths)
     turns = [wrap_angle_rad(headings[i] - headings[i - 1]) for i in range(1, n_legs)]
-    tangents: list[float] = []
-    radii: list[float] = []
+    corners: list[tuple[float, float, float, list[float], list[float], list[float], list[float], float] | None] = []
     for i, turn in enumerate(turns, start=1):
         room_in = lengths[i - 1] * (1.0 if i == 1 else 0.5)
         room_out = lengths[i] * (1.0 if i == n_legs - 1 else 0.5)
-        radius = fillet_radius_m(turn, tolerance_m, min(room_in, room_out) * 0.999)
-        radii.append(radius)
-        tangents.append(0.0 if math.isinf(radius) else radius * math.tan(0.5 * abs(turn)))
-    pieces: list[Piece] = []
+        corners.append(corner_piece(turn, min(room_in, room_out) * 0.999, limits) if abs(turn) > 1e-6 else None)
+    tangents = [0.0 if c is None else c[1] for c in corners]
+    pieces: list[PathPiece] = []
     s = 0.0
     for leg in range(n_legs):
         cut_start = tangents[leg - 1] if leg > 0 else 0.0
         cut_end = tangents[leg] if leg < n_legs - 1 else 0.0
         (ax, ay), heading = points[leg], headings[leg]
         length = max(lengths[leg] - cut_start - cut_end, 0.0)
-        if length > 0.0:
+        if length > 1e-6:
             pieces.append(Piece(s, length, ax + cut_start * math.cos(heading), ay + cut_start * math.sin(heading),
                                 heading, 0.0))
             s += length
-        if leg < n_legs - 1 and tangents[leg] > 0.0:
-            turn, radius = turns[leg], radii[leg]
+        corner = corners[leg] if leg < n_legs - 1 else None
+        if corner is not None:
+            kappa, T, _, xs, ys, thetas, kappas, ds = corner
             bx, by = points[leg + 1]
-            start_x, start_y = bx - tangents[leg] * math.cos(heading), by - tangents[leg] * math.sin(heading)
-            arc_length = radius * abs(turn)
-            pieces.append(Piece(s, arc_length, start_x, start_y, heading, math.copysign(1.0 / radius, turn)))
-            s += arc_length
+            ox, oy = bx - T * math.cos(heading), by - T * math.sin(heading)
+            c, si = math.cos(heading), math.sin(heading)
+            gx = tuple(ox + c * x - si * y for x, y in zip(xs, ys, strict=True))
+            gy = tuple(oy + si * x + c * y for x, y in zip(xs, ys, strict=True))
+            length_c = ds * (len(xs) - 1)
+            pieces.append(CornerPiece(s, length_c, gx, gy, tuple(heading + t for t in thetas), tuple(kappas), ds,
+                                      math.copysign(kappa, turns[leg])))
+            s += length_c
     return pieces
 
 
 # --- 2. the desired speed -----------------------------------------------------------------------
 
 
-def turn_speed_limit_mps(kappa_radpm: float, limits: ProfileLimits) -> float:
+def turn_speed_limit_mps(kappa_radpm: float, limits: ProfileLimits, ramp: bool = True) -> float:
     """The largest speed along a curvature ``kappa`` the rover can keep to:
 
     - its turn rate: ``v |kappa| <= w_max``;
@@ -182,7 +314,7 @@ def turn_speed_limit_mps(kappa_radpm: float, limits: ProfileLimits) -> float:
         return speed
     speed = min(speed, limits.max_turn_rate_radps / k,
                 limits.max_wheel_rim_mps / (1.0 + 0.5 * limits.track_width_m * k))
-    a = k / (2.0 * limits.max_ang_accel_radps2) if math.isfinite(limits.max_ang_accel_radps2) else 0.0
+    a = k / (2.0 * limits.max_ang_accel_radps2) if ramp and math.isfinite(limits.max_ang_accel_radps2) else 0.0
     b, c = limits.actuator_lag_s, 0.5 / k
     if a > 0.0:
         speed = min(speed, (-b + math.sqrt(b * b + 4.0 * a * c)) / (2.0 * a))
@@ -193,13 +325,14 @@ def turn_speed_limit_mps(kappa_radpm: float, limits: ProfileLimits) -> float:
 
 def braking_speed_mps(distance_m: float, v_end_mps: float, accel_mps2: float, lag_s: float) -> float:
     """The largest speed from which the rover is down to ``v_end`` within ``distance_m``,
-    braking at ``accel`` after its actuator's lag ``T``: ``v T + (v^2 - v_end^2) / (2 a) <= d``,
-    so ``v = -a T + sqrt(a^2 T^2 + 2 a d + v_end^2)``."""
+    braking at ``accel`` after its actuator's lag ``T`` (during which it keeps the excess
+    ``v - v_end``): ``(v - v_end) T + (v^2 - v_end^2) / (2 a) <= d``, so
+    ``v = -a T + sqrt(a^2 T^2 + 2 a (d + v_end T) + v_end^2)``, which is ``v_end`` at ``d = 0``."""
     d = max(distance_m, 0.0)
     if math.isinf(accel_mps2):
         return math.inf if lag_s == 0.0 else v_end_mps + d / lag_s
     aT = accel_mps2 * lag_s
-    return -aT + math.sqrt(aT * aT + 2.0 * accel_mps2 * d + v_end_mps * v_end_mps)
+    return -aT + math.sqrt(aT * aT + 2.0 * accel_mps2 * (d + v_end_mps * lag_s) + v_end_mps * v_end_mps)
 
 
 def accelerating_speed_mps(distance_m: float, v_start_mps: float, accel_mps2: float) -> float:
@@ -210,7 +343,7 @@ def accelerating_speed_mps(distance_m: float, v_start_mps: float, accel_mps2: fl
     return math.sqrt(v_start_mps * v_start_mps + 2.0 * accel_mps2 * max(distance_m, 0.0))
 
 
-def planned_speed_mps(s_m: float, pieces: Sequence[Piece], caps_mps: Sequence[float], length_m: float,
+def planned_speed_mps(s_m: float, pieces: Sequence[PathPiece], caps_mps: Sequence[float], length_m: float,
                       limits: ProfileLimits) -> float:
     """The desired speed at arc length ``s_m``: its own piece's cap, the braking curve to every
     slower piece ahead and to the stop at ``length_m``, the acceleration from every slower
