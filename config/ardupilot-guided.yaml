@@ -6,10 +6,13 @@ rover:
   track_width_m: 0.5
   limits: {max_speed_mps: 1.5, max_turn_rate_radps: 1.5, max_wheel_speed_mps: 2.0, max_accel_mps2: 1.0,
            max_ang_accel_radps2: 2.0}
+  # ArduPilot's speed and turn-rate controllers follow a guided target with about this lag.
+  actuator_lag_s: 0.25
 control:
   rate_hz: 20   # the autopilot streams pose at up to 40 Hz
   controller: {kind: discrete}
-  path: {kind: mission, v0_mps: 1.0, tau_s: 0.5, tau2_m: 0.5}
+  path: {kind: mission, v0_mps: 1.0, tau_s: 0.5}
+  goal_tolerance_m: 0.05
 pose_source: {kind: mavlink}
 actuator: {kind: mavlink}
 mavlink:

@@ -1,0 +1,327 @@
+"""The daemon against real ArduPilot Rover SITL: a mission flown in GUIDED, the same mission in
+ArduPilot's own AUTO for comparison (both measured here), a pilot takeover, an autopilot restart.
+
+Every test uploads its mission with the MAVLink mission protocol from the test itself and prints
+the figures it measured: cross-track error against the mission's polyline (RMS, max), the
+largest overshoot past the corner, the rest distance from the last waypoint and the time to
+complete. They assert behaviour (the run ends, where, and how); the figures are for reading.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+from pymavlink import mavutil
+
+from service.cli import run_daemon
+from service.config import CONFIG_DIR, DaemonConfig, parse_model, read_yaml
+from service.runtime import RunSummary
+from service.tracking.geometry import PathTracker, Polyline
+from sim.mavlink_vehicle import offset_location_e7
+from tests.daemon_harness import merge
+from tests.sitl.conftest import Sitl, start_sitl
+
+#: One 90-degree corner, 25 m, local NED about the vehicle's start (north, east).
+MISSION_NE = [(15.0, 0.0), (15.0, 10.0)]
+CRUISE_MPS = 1.0
+MODE_MANUAL, MODE_HOLD, MODE_AUTO, MODE_GUIDED = 0, 4, 10, 15
+_results: dict[str, dict[str, float]] = {}
+
+
+@dataclass
+class Track:
+    """What the observer saw: poses (t, north, east, speed) and mode changes (t, mode)."""
+
+    poses: list[tuple[float, float, float, float]] = field(default_factory=list)
+    modes: list[tuple[float, int]] = field(default_factory=list)
+    reached: set[int] = field(default_factory=set)
+
+
+class Watcher(threading.Thread):
+    """Reads the observer link in a thread while the daemon runs on the test's event loop."""
+
+    def __init__(self, link: Any) -> None:
+        super().__init__(daemon=True)
+        self.link = link
+        self.track = Track()
+        self.stop_event = threading.Event()
+        self.lock = threading.Lock()
+
+    def run(self) -> None:
+        while not self.stop_event.is_set():
+            with self.lock:
+                msg = self.link.recv_match(type=["LOCAL_POSITION_NED", "HEARTBEAT", "MISSION_ITEM_REACHED"],
+                                           blocking=True, timeout=0.2)
+            if msg is None:
+                continue
+            now = time.monotonic()
+            kind = msg.get_type()
+            if kind == "LOCAL_POSITION_NED":
+                self.track.poses.append((now, msg.x, msg.y, math.hypot(msg.vx, msg.vy)))
+            elif kind == "HEARTBEAT" and msg.get_srcSystem() == 1 and msg.type == mavutil.mavlink.MAV_TYPE_GROUND_ROVER:
+                if not self.track.modes or self.track.modes[-1][1] != msg.custom_mode:
+                    self.track.modes.append((now, msg.custom_mode))
+            elif kind == "MISSION_ITEM_REACHED":
+                self.track.reached.add(msg.seq)
+
+    def finish(self) -> Track:
+        self.stop_event.set()
+        self.join(timeout=2.0)
+        return self.track
+
+
+def request_streams(link: Any) -> None:
+    for message_id in (mavutil.mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                       mavutil.mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):
+        link.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, message_id, 50_000,
+                                   0, 0, 0, 0, 0)
+
+
+def upload_mission(link: Any, north_east_m: list[tuple[float, float]]) -> None:
+    """The MAVLink mission protocol: MISSION_COUNT, answer each MISSION_REQUEST(_INT) with a
+    MISSION_ITEM_INT, until MISSION_ACK. Item 0 is home (ArduPilot keeps its own)."""
+    position = link.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=10.0)
+    assert position is not None, "no GLOBAL_POSITION_INT from the autopilot"
+    lat0, lon0 = position.lat, position.lon
+    items = [(lat0, lon0)] + [offset_location_e7(lat0, lon0, n, e) for n, e in north_east_m]
+    link.mav.mission_count_send(1, 1, len(items), mavutil.mavlink.MAV_MISSION_TYPE_MISSION)
+    deadline = time.monotonic() + 20.0
+    while time.monotonic() < deadline:
+        msg = link.recv_match(type=["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], blocking=True,
+                              timeout=1.0)
+        if msg is None:
+            continue
+        if msg.get_type() == "MISSION_ACK":
+            assert msg.type == mavutil.mavlink.MAV_MISSION_ACCEPTED, f"mission refused: {msg}"
+            return
+        lat, lon = items[msg.seq]
+        link.mav.mission_item_int_send(
+            1, 1, msg.seq, mavutil.mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavutil.mavlink.MAV_CMD_NAV_WAYPOINT,
+            0, 1, 0, 0, 0, 0, lat, lon, 0.0, mavutil.mavlink.MAV_MISSION_TYPE_MISSION)
+    raise AssertionError("mission upload: no MISSION_ACK")
+
+
+def command(link: Any, cmd: int, *params: float) -> None:
+    padded = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+    for _ in range(10):
+        link.mav.command_long_send(1, 1, cmd, 0, *padded)
+        ack = link.recv_match(type="COMMAND_ACK", blocking=True, timeout=1.0)
+        if ack is not None and ack.command == cmd and ack.result == mavutil.mavlink.MAV_RESULT_ACCEPTED:
+            return
+        time.sleep(0.5)
+    raise AssertionError(f"command {cmd} not accepted")
+
+
+def set_param(link: Any, name: str, value: float) -> None:
+    for _ in range(10):
+        link.mav.param_set_send(1, 1, name.encode(), value, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+        echo = link.recv_match(type="PARAM_VALUE", blocking=True, timeout=1.0)
+        if echo is not None and echo.param_id == name and abs(echo.param_value - value) < 1e-4:
+            return
+    raise AssertionError(f"parameter {name} not set")
+
+
+def path_figures(track: Track, start_ne: tuple[float, float], t_start: float, t_end: float) -> dict[str, float]:
+    """Cross-track RMS/max against the mission's polyline, corner overshoot, rest distance, time."""
+    polyline = Polyline([start_ne, *MISSION_NE])
+    follower = PathTracker(polyline)
+    errors, overshoot, sign, sign_changes = [], 0.0, 0, 0
+    for t, north, east, _ in track.poses:
+        if t_start <= t <= t_end:
+            projection = follower.project(north, east)
+            errors.append(projection.distance_m)
+            corner = follower.corner_overshoot_m(projection)
+            if corner is not None:
+                overshoot = max(overshoot, corner[1])
+                now = 1 if projection.distance_m > 0.01 else -1 if projection.distance_m < -0.01 else 0
+                if now != 0:
+                    sign_changes += int(sign != 0 and now != sign)
+                    sign = now
+    assert errors, "no poses while tracking"
+    # Where it rests: the end of the second at rest that ends the window.
+    last = [p for p in track.poses if p[0] <= t_end + 1.0][-1]
+    goal = MISSION_NE[-1]
+    return {"cross_track_rms_m": math.sqrt(sum(e * e for e in errors) / len(errors)),
+            "cross_track_max_m": max(abs(e) for e in errors), "corner_overshoot_m": overshoot,
+            "corner_sign_changes": float(sign_changes),
+            "rest_distance_m": math.hypot(goal[0] - last[1], goal[1] - last[2]),
+            "time_to_complete_s": t_end - t_start}
+
+
+def print_figures(name: str, figures: dict[str, float]) -> None:
+    _results[name] = figures
+    print(f"\n{name}: " + ", ".join(f"{key} {value:.3f}" for key, value in figures.items()))
+    if "guided" in _results and "auto" in _results:
+        g, a = _results["guided"], _results["auto"]
+        print("GUIDED (neurotrack) vs AUTO (ArduPilot), same mission, skid-steer SITL: "
+              + ", ".join(f"{key} {g[key]:.3f} / {a[key]:.3f}" for key in g))
+
+
+def guided_config(sitl: Sitl, **overrides: Any) -> DaemonConfig:
+    base = read_yaml(CONFIG_DIR / "ardupilot-guided.yaml")
+    data = merge(base, {"mavlink": {"endpoint": sitl.daemon_endpoint, "set_guided_and_arm": True},
+                        "recorder": {"enabled": False}, "failsafe": {"startup_timeout_s": 60}})
+    return parse_model(DaemonConfig, merge(data, overrides), "sitl test config")
+
+
+def at_start(link: Any) -> tuple[float, float]:
+    position = link.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=10.0)
+    assert position is not None
+    return position.x, position.y
+
+
+def run_guided(sitl: Sitl, config: DaemonConfig, during: Any = None) -> tuple[RunSummary, Track, float, float,
+                                                                             tuple[float, float]]:
+    link = sitl.observer()
+    request_streams(link)
+    upload_mission(link, MISSION_NE)
+    start_ne = at_start(link)
+    watcher = Watcher(link)
+    watcher.start()
+
+    async def daemon() -> RunSummary:
+        task = asyncio.create_task(run_daemon(config, CONFIG_DIR, "sitl", "sitl test config"))
+        if during is not None:
+            await during(watcher)
+        return await asyncio.wait_for(task, 180.0)
+
+    t0 = time.monotonic()
+    try:
+        summary = asyncio.run(daemon())
+        t1 = time.monotonic()
+        time.sleep(1.5)  # the HOLD heartbeat and the last poses
+    finally:
+        track = watcher.finish()
+        link.close()
+    return summary, track, t0, t1, start_ne
+
+
+def tracking_window(track: Track, t0: float, rest_s: float = 1.0) -> tuple[float, float]:
+    """From the first movement to the first moment, within 3 m of the last waypoint, after which
+    the rover stays below 0.08 m/s for ``rest_s`` (the same rule for GUIDED and for AUTO)."""
+    poses = [p for p in track.poses if p[0] >= t0]
+    moving = [t for t, _, _, speed in poses if speed > 0.1]
+    assert moving, "the rover never moved"
+    goal = MISSION_NE[-1]
+    for i, (t, north, east, _) in enumerate(poses):
+        if t < moving[0] or math.hypot(goal[0] - north, goal[1] - east) > 3.0:
+            continue
+        after = [p for p in poses[i:] if p[0] <= t + rest_s]
+        if after[-1][0] >= t + rest_s - 0.1 and all(p[3] < 0.08 for p in after):
+            return moving[0], t
+    raise AssertionError("the rover never came to rest near the last waypoint")
+
+
+def test_a_mission_flown_to_the_end_in_guided(sitl: Sitl) -> None:
+    summary, track, t0, t1, start_ne = run_guided(sitl, guided_config(sitl))
+    assert summary.exit_code == 0, (summary.ended_by, summary.failsafes)
+    assert "at rest" in summary.ended_by
+    assert summary.metrics is not None
+    begin, end = tracking_window(track, t0)
+    figures = path_figures(track, start_ne, begin, end)
+    print_figures("guided", figures)
+    print("daemon summary: " + ", ".join(f"{k} {v}" for k, v in summary.metrics.items()))
+    # At rest within the goal tolerance, measured by the observer, not the daemon.
+    assert figures["rest_distance_m"] < guided_config(sitl).control.goal_tolerance_m + 0.05
+    # HOLD came after the rover was at rest, not before.
+    holds = [t for t, mode in track.modes if mode == MODE_HOLD and t > t0]
+    assert holds, track.modes
+    moving_after_hold = [speed for t, _, _, speed in track.poses if t >= holds[0]]
+    assert all(speed < 0.1 for speed in moving_after_hold), moving_after_hold[:10]
+
+
+def came_to_rest_past_the_corner(track: Track, rest_s: float = 2.0) -> bool:
+    """The rover has reached the corner's waypoint, then moved on, and stayed at rest ``rest_s``
+    near the last waypoint (not pivoting at the corner)."""
+    if 1 not in track.reached or not track.poses:
+        return False
+    now, north, east, _ = track.poses[-1]
+    if math.hypot(MISSION_NE[-1][0] - north, MISSION_NE[-1][1] - east) > 3.0:
+        return False
+    recent = [speed for t, _, _, speed in track.poses if t >= now - rest_s]
+    moved = any(speed > 0.3 for t, _, _, speed in track.poses if t < now - rest_s)
+    # (AUTO holds its last waypoint by creeping at a few cm/s: below 0.08 m/s counts as at rest.)
+    return moved and bool(recent) and max(recent) < 0.08 and track.poses[0][0] < now - 3 * rest_s
+
+
+def test_the_same_mission_in_auto_for_comparison(sitl: Sitl) -> None:
+    link = sitl.observer()
+    try:
+        request_streams(link)
+        set_param(link, "WP_SPEED", CRUISE_MPS)
+        set_param(link, "CRUISE_SPEED", CRUISE_MPS)
+        upload_mission(link, MISSION_NE)
+        start_ne = at_start(link)
+        command(link, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        command(link, mavutil.mavlink.MAV_CMD_DO_SET_MODE, mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                MODE_AUTO)
+        watcher = Watcher(link)
+        t0 = time.monotonic()
+        watcher.start()
+        deadline = t0 + 90.0
+        while time.monotonic() < deadline and not came_to_rest_past_the_corner(watcher.track):
+            time.sleep(0.2)
+        track = watcher.finish()
+    finally:
+        link.close()
+    assert came_to_rest_past_the_corner(track), ("AUTO did not finish the mission", track.reached,
+                                                 track.poses[-1], track.modes)
+    begin, end = tracking_window(track, t0)
+    print_figures("auto", path_figures(track, start_ne, begin, end))
+
+
+def test_a_pilot_taking_over_by_a_mode_change_ends_the_run_at_once(sitl: Sitl) -> None:
+    async def take_over(watcher: Watcher) -> None:
+        await asyncio.sleep(1.0)
+        while not any(mode == MODE_GUIDED for _, mode in watcher.track.modes):
+            await asyncio.sleep(0.2)
+        await asyncio.sleep(4.0)  # tracking, under way
+        with watcher.lock:
+            watcher.link.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                               mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MODE_MANUAL,
+                                               0, 0, 0, 0, 0)
+
+    summary, track, _, _, _ = run_guided(sitl, guided_config(sitl), during=take_over)
+    assert summary.exit_code == 1
+    assert any("MANUAL" in cause for cause in summary.failsafes), summary.failsafes
+    # Nobody switched it back: the pilot keeps it.
+    assert track.modes[-1][1] == MODE_MANUAL, track.modes
+
+
+def test_an_autopilot_restart_mid_run_is_a_failsafe(tmp_path: Path) -> None:
+    (tmp_path / "vehicle").mkdir()
+    sitl = start_sitl(tmp_path / "vehicle")
+    try:
+        async def restart(watcher: Watcher) -> None:
+            while not any(mode == MODE_GUIDED for _, mode in watcher.track.modes):
+                await asyncio.sleep(0.2)
+            await asyncio.sleep(4.0)
+            sitl.stop()
+            await asyncio.to_thread(sitl.start)
+
+        summary, track, _, t1, _ = run_guided(sitl, guided_config(sitl), during=restart)
+        print("after the restart: " + "; ".join(summary.failsafes))
+        # The run ends on a failsafe; the daemon neither re-arms the fresh autopilot nor puts it in
+        # GUIDED. (The fresh autopilot's first heartbeat says MANUAL before any timestamped pose
+        # shows the reboot, so the cause named is a mode change.)
+        assert summary.exit_code == 1
+        assert summary.failsafes, summary.ended_by
+        restarted_at = max(t for t, mode in track.modes if mode == MODE_GUIDED)
+        assert all(mode != MODE_GUIDED for t, mode in track.modes if t > restarted_at), track.modes
+    finally:
+        sitl.stop()
+
+
+@pytest.fixture(autouse=True)
+def _print_comparison(capsys: pytest.CaptureFixture[str]) -> Any:
+    yield
+    with capsys.disabled():
+        for name, figures in _results.items():
+            print(f"\n[sitl] {name}: " + ", ".join(f"{k} {v:.3f}" for k, v in figures.items()))
