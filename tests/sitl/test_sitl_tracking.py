@@ -220,7 +220,7 @@ def tracking_window(track: Track, t0: float, rest_s: float = 1.0) -> tuple[float
 
 
 def test_a_mission_flown_to_the_end_in_guided(sitl: Sitl) -> None:
-    summary, track, t0, t1, start_ne = run_guided(sitl, guided_config(sitl))
+    summary, track, t0, _, start_ne = run_guided(sitl, guided_config(sitl))
     assert summary.exit_code == 0, (summary.ended_by, summary.failsafes)
     assert "at rest" in summary.ended_by
     assert summary.metrics is not None
@@ -277,11 +277,15 @@ def test_the_same_mission_in_auto_for_comparison(sitl: Sitl) -> None:
     print_figures("auto", path_figures(track, start_ne, begin, end))
 
 
+async def in_guided(watcher: Watcher) -> None:
+    """Until the observer has seen the vehicle in GUIDED (the watcher thread has no event to await)."""
+    while not any(mode == MODE_GUIDED for _, mode in watcher.track.modes):  # noqa: ASYNC110
+        await asyncio.sleep(0.2)
+
+
 def test_a_pilot_taking_over_by_a_mode_change_ends_the_run_at_once(sitl: Sitl) -> None:
     async def take_over(watcher: Watcher) -> None:
-        await asyncio.sleep(1.0)
-        while not any(mode == MODE_GUIDED for _, mode in watcher.track.modes):
-            await asyncio.sleep(0.2)
+        await in_guided(watcher)
         await asyncio.sleep(4.0)  # tracking, under way
         with watcher.lock:
             watcher.link.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0,
@@ -300,13 +304,12 @@ def test_an_autopilot_restart_mid_run_is_a_failsafe(tmp_path: Path) -> None:
     sitl = start_sitl(tmp_path / "vehicle")
     try:
         async def restart(watcher: Watcher) -> None:
-            while not any(mode == MODE_GUIDED for _, mode in watcher.track.modes):
-                await asyncio.sleep(0.2)
+            await in_guided(watcher)
             await asyncio.sleep(4.0)
             sitl.stop()
             await asyncio.to_thread(sitl.start)
 
-        summary, track, _, t1, _ = run_guided(sitl, guided_config(sitl), during=restart)
+        summary, track, _, _, _ = run_guided(sitl, guided_config(sitl), during=restart)
         print("after the restart: " + "; ".join(summary.failsafes))
         # The run ends on a failsafe; the daemon neither re-arms the fresh autopilot nor puts it in
         # GUIDED. (The fresh autopilot's first heartbeat says MANUAL before any timestamped pose
