@@ -142,8 +142,8 @@ class RegulatedPurePursuit(PathFollower):
         gx, gy, _ = path.point_at(path.length_m)
         to_goal_m = math.hypot(gx - pose.x_m, gy - pose.y_m)
         remaining_m = max(path.length_m - s_robot, 0.0)
-        if to_goal_m < p.goal_tolerance_m and remaining_m < p.max_lookahead_m:
-            return ControlOutput(0.0, 0.0)
+        if (to_goal_m < p.goal_tolerance_m and remaining_m < p.max_lookahead_m) or remaining_m <= 1e-3:
+            return ControlOutput(0.0, 0.0)  # Nav2's goal checker; or the rover is past the path's end
         lookahead = lookahead_distance_m(last.v_mps, p.lookahead_time_s, p.min_lookahead_m, p.max_lookahead_m)
         x_l, y_l = to_robot_frame(pose, *lookahead_point(path, s_robot, pose.x_m, pose.y_m, lookahead))
         angle_to_path = math.atan2(y_l, x_l)
@@ -195,8 +195,10 @@ class Stanley(PathFollower):
         gx, gy, _ = path.point_at(path.length_m)
         to_goal_m = math.hypot(gx - pose.x_m, gy - pose.y_m)
         remaining_m = max(path.length_m - front.s_m + p.wheelbase_m, 0.0)
-        if to_goal_m < p.goal_tolerance_m and remaining_m < 2.0 * p.wheelbase_m:
-            return ControlOutput(0.0, 0.0)
+        end_heading = path.headings_rad[-1]
+        past_m = (pose.x_m - gx) * math.cos(end_heading) + (pose.y_m - gy) * math.sin(end_heading)
+        if (to_goal_m < p.goal_tolerance_m and remaining_m < 2.0 * p.wheelbase_m) or past_m >= 0.0:
+            return ControlOutput(0.0, 0.0)  # at the goal, or past the path's end
         target = approach_velocity_constraint_mps(self.speed_mps, min(remaining_m, to_goal_m),
                                                   p.approach_distance_m, p.min_approach_mps)
         v = last.v_mps + p.Kp * (target - last.v_mps)  # pid_control, one step of it

@@ -87,7 +87,15 @@ class Polyline:
             distance_sq = dx * dx + dy * dy
             if distance_sq < best_sq:
                 best_sq = distance_sq
-                side = ux * dy - uy * dx
+                # At an inner vertex the side is taken across the mean of the two legs' directions
+                # (either leg alone calls a point straight past the corner neither side).
+                vertex = (index + 1 if along >= length and index + 1 < len(self.lengths_m)
+                          else index if along <= 0.0 and index > 0 else None)
+                sx, sy = ux, uy
+                if vertex is not None:
+                    h_in, h_out = self.headings_rad[vertex - 1], self.headings_rad[vertex]
+                    sx, sy = math.cos(h_in) + math.cos(h_out), math.sin(h_in) + math.sin(h_out)
+                side = sx * dy - sy * dx
                 sign = 1.0 if side >= 0.0 else -1.0
                 best = Projection(self.starts_m[index] + along, sign * math.sqrt(distance_sq), index, heading)
         assert best is not None

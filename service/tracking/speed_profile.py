@@ -5,18 +5,21 @@ polyline at ``v_r = v0 (1 - exp(-t/tau)) (1 - exp(-s/tau2))`` whatever the rover
 heading jumps at each corner: at speed the rover then swings past the corner and trails the
 desired point. Equations (27)-(30) stay the control law; what they are given changes:
 
-1. **The posture** (``P_d`` of (3), fed to (27)-(30)): each corner is replaced by a circular arc
-   (:func:`fillet_radius_m`) whose farthest point from the corner is ``corner_tolerance_m``,
-   so ``theta_d`` turns continuously and the corner is cut by at most that much.
+1. **The posture** (``P_d`` of (3), fed to (27)-(30)): each corner is replaced by a curve whose
+   curvature ramps up linearly, holds, and ramps down (:func:`corner_piece`), the gentlest that
+   passes within ``corner_tolerance_m`` of the corner, so ``theta_d`` turns continuously.
 2. **The desired speed** (``v_r`` of (27)-(28)): the largest speed at which the rover can stay
-   on the smoothed path, from its limits: on an arc, its turn rate, wheel speed and the time its
-   turn rate takes to build up (angular acceleration and actuator lag,
-   :func:`turn_speed_limit_mps`); before an arc and before the goal, a braking curve that starts
-   early by the actuator's lag (:func:`braking_speed_mps`); after an arc, the acceleration
-   limit (:func:`accelerating_speed_mps`). The start ramp ``1 - exp(-t/tau)`` of III-A stays;
-   the lag-aware braking curve replaces the stop ramp ``1 - exp(-s/tau2)``.
+   on the smoothed path, from its limits: through a corner, its turn rate, wheel speed and
+   actuator lag (:func:`corner_speed_mps`), the curvature ramps long enough for the angular
+   acceleration (:func:`transition_length_m`); before a corner and before the goal, a braking
+   curve that allows for the actuator's lag (:func:`braking_speed_mps`); after a corner, the
+   acceleration limit (:func:`accelerating_speed_mps`); then a first-order smoothing
+   (:func:`smoothed_speed_mps`) taken as far ahead as it delays, so the desired acceleration has
+   no steps. The start ramp ``1 - exp(-t/tau)`` of III-A stays; the lag-aware braking curve
+   replaces the stop ramp ``1 - exp(-s/tau2)``.
 3. **The desired turn rate** (``w_d`` of (28)): ``w_d = v_r kappa``, ``kappa`` the curvature
-   of the smoothed path at the desired point (0 on the straights, as in section V).
+   of the smoothed path the actuator's lag ahead of the desired point (0 on the straights, as
+   in section V), so the turn is commanded when the rover has to start it.
 4. **The desired point's progress**: its lead over the rover's closest point on the path is
    bounded (see :class:`service.tracking.paths.PlannedWaypointPath`).
 
@@ -70,21 +73,6 @@ class ProfileLimits:
 
 
 # --- 1. the posture: corners become arcs -------------------------------------------------------
-
-
-def fillet_radius_m(turn_rad: float, tolerance_m: float, room_m: float) -> float:
-    """The radius of the arc that replaces a corner turning by ``turn_rad``.
-
-    An arc of radius ``r`` tangent to both legs passes ``r (1/cos(turn/2) - 1)`` from the corner
-    and starts ``r tan(turn/2)`` before it; the first must stay within ``tolerance_m``, the second
-    within ``room_m`` (the share of the legs this corner may use).
-    """
-    half = 0.5 * abs(turn_rad)
-    if half < 1e-9:
-        return math.inf
-    by_tolerance = tolerance_m / (1.0 / math.cos(half) - 1.0)
-    by_room = room_m / math.tan(half)
-    return max(min(by_tolerance, by_room), 1e-3)
 
 
 @dataclass(frozen=True, slots=True)
