@@ -197,7 +197,8 @@ class Stanley(PathFollower):
         remaining_m = max(path.length_m - front.s_m + p.wheelbase_m, 0.0)
         end_heading = path.headings_rad[-1]
         past_m = (pose.x_m - gx) * math.cos(end_heading) + (pose.y_m - gy) * math.sin(end_heading)
-        if (to_goal_m < p.goal_tolerance_m and remaining_m < 2.0 * p.wheelbase_m) or past_m >= 0.0:
+        on_last_leg = front.segment == len(path.lengths_m) - 1
+        if (to_goal_m < p.goal_tolerance_m and remaining_m < 2.0 * p.wheelbase_m) or (on_last_leg and past_m >= 0.0):
             return ControlOutput(0.0, 0.0)  # at the goal, or past the path's end
         target = approach_velocity_constraint_mps(self.speed_mps, min(remaining_m, to_goal_m),
                                                   p.approach_distance_m, p.min_approach_mps)
