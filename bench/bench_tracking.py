@@ -39,6 +39,8 @@ from sim.scenario import Scenario, run_scenario
 DT_S = 0.01
 V0_MPS = 1.0
 GOAL_TOLERANCE_M = 0.05
+#: The daemon's default corner tolerance of the planned profile.
+CORNER_TOLERANCE_M = 0.05
 ROVER = RoverConfig.model_validate({
     "wheel_radius_m": 0.1, "track_width_m": 0.5,
     "limits": {"max_speed_mps": 1.2, "max_turn_rate_radps": 2.5, "max_wheel_speed_mps": 1.5,
@@ -86,7 +88,7 @@ def build(tracker: str, path: BenchPath, lag_s: float) -> tuple[Reference, Contr
     limits = ROVER.rover_limits()
     defaults = DaemonConfig().control.controller
     planned = PlannedWaypointPath(path.points, V0_MPS, 0.5, ProfileLimits.from_rover(
-        limits, V0_MPS, actuator_lag_s=lag_s, corner_tolerance_m=0.05))
+        limits, V0_MPS, actuator_lag_s=lag_s, corner_tolerance_m=CORNER_TOLERANCE_M))
     if tracker == "default":
         return planned, defaults.build()
     if tracker == "paper-exact":
