@@ -465,7 +465,7 @@ class ControlConfig(Model):
         WaypointReference(kind="waypoints", file="paths/demo.yaml", v0_mps=0.8, tau_s=0.5, tau2_m=0.5),
         description="What to track.")
     goal_tolerance_m: PositiveFloat = Field(0.1, description="The run is done when the path is finished and the "
-                                            "rover is this close to its end.")
+                                            "rover is this close to its end and at rest by its own measurement.")
     finish_timeout_s: PositiveFloat = Field(15.0, description="After the path is finished, stop anyway after this "
                                             "(a failsafe naming the distance left).")
 
