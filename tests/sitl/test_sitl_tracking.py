@@ -328,3 +328,20 @@ def _print_comparison(capsys: pytest.CaptureFixture[str]) -> Any:
     with capsys.disabled():
         for name, figures in _results.items():
             print(f"\n[sitl] {name}: " + ", ".join(f"{k} {v:.3f}" for k, v in figures.items()))
+
+
+def test_the_car_model_flies_the_mission_in_guided_to_rest(tmp_path: Path) -> None:
+    # ArduPilot's Ackermann car lags its commands by about 0.4 s: the profile plans for that.
+    (tmp_path / "car").mkdir()
+    car = start_sitl(tmp_path / "car", model="rover")
+    try:
+        config = guided_config(car, rover={"actuator_lag_s": 0.4})
+        summary, track, t0, _, start_ne = run_guided(car, config)
+        assert summary.exit_code == 0, (summary.ended_by, summary.failsafes)
+        assert "at rest" in summary.ended_by
+        begin, end = tracking_window(track, t0)
+        figures = path_figures(track, start_ne, begin, end)
+        print_figures("guided-car", figures)
+        assert figures["rest_distance_m"] < config.control.goal_tolerance_m + 0.05
+    finally:
+        car.stop()
