@@ -207,3 +207,14 @@ def test_sigterm_while_waiting_for_devices_ends_the_start_up(tmp_path: Path) -> 
     text = "".join(lines) + out
     assert process.returncode == 0, text
     assert "stop requested: SIGTERM" in text and "Traceback" not in text
+
+
+def test_a_planned_path_beyond_its_point_limit_is_refused_in_one_line(tmp_path: Path) -> None:
+    waypoints = tmp_path / "dense.yaml"
+    waypoints.write_text("frame: local_ned\npoints:\n" + "".join(f"  - [{i * 0.1:.1f}, {(i % 2) * 0.1:.1f}]\n"
+                                                                   for i in range(2000)))
+    config = tmp_path / "rover.yaml"
+    config.write_text(f"control: {{path: {{kind: waypoints, file: '{waypoints}', profile: planned}}}}\n")
+    _assert_one_line(_neurotrack("check", str(config)), "rover.yaml", "control.path", "at most 500 points")
+    config.write_text(f"control: {{path: {{kind: waypoints, file: '{waypoints}', profile: paper}}}}\n")
+    assert _neurotrack("check", str(config)).returncode == 0

@@ -38,7 +38,7 @@ from service.config import DaemonConfig
 from service.recording.recorder import Recorder
 from service.runtime import EXIT_FAILSAFE, EXIT_INTERNAL, EXIT_OK
 from service.tracking.control import DiscretePathController
-from service.tracking.paths import ExpressionError, WaypointPath
+from service.tracking.paths import ExpressionError, PlannedWaypointPath, WaypointPath
 from tests.daemon_harness import Observer, assert_commands_within_acceleration_limits, merge, run, straight_config
 
 Patch = Callable[[pytest.MonkeyPatch], None]
@@ -175,9 +175,14 @@ CASES: list[Case] = [
          config={"can": {"heartbeat_timeout_s": 5.0},
                  "failsafe": {"pose_stale_s": 5.0, "wheel_follow_time_s": 5.0}}),
     Case("exception in the reference", "internal error in the reference: ExpressionError", EXIT_INTERNAL,
-         patch=raising(WaypointPath, "ramped_speed", 150, ExpressionError("reference.x: at u = 1.5: math range"))),
+         patch=raising(PlannedWaypointPath, "planned_speed", 150,
+                       ExpressionError("reference.x: at u = 1.5: math range"))),
     Case("exception in the reference early", "internal error in the reference: ZeroDivisionError", EXIT_INTERNAL,
-         patch=raising(WaypointPath, "ramped_speed", 5, ZeroDivisionError("float division by zero"))),
+         patch=raising(PlannedWaypointPath, "planned_speed", 5, ZeroDivisionError("float division by zero"))),
+    Case("exception in the paper's reference", "internal error in the reference: OverflowError", EXIT_INTERNAL,
+         patch=raising(WaypointPath, "ramped_speed", 150, OverflowError("math range error")),
+         config={"control": {"path": {"kind": "waypoints", "points": [[0.0, 0.0], [3.0, 0.0]], "v0_mps": 0.8,
+                                      "profile": "paper"}}}),
     Case("exception in the controller", "internal error in the controller: OverflowError", EXIT_INTERNAL,
          patch=raising(DiscretePathController, "step", 150, OverflowError("math range error"))),
     Case("exception in the driver's send", "internal error in the driver odrive/wheels: OSError", EXIT_INTERNAL,
