@@ -47,7 +47,7 @@ Patch = Callable[[pytest.MonkeyPatch], None]
 @dataclass(frozen=True)
 class Case:
     name: str
-    cause: str  # a substring the named cause must hold
+    cause: str  # a substring the named cause must hold ("a|b": either)
     exit_code: int
     faults: tuple[str, ...] = ()
     config: dict[str, Any] = field(default_factory=dict)
@@ -156,8 +156,10 @@ SIM_FAULTS = [
     ("axis-right", "node 1 (right) reports axis error"),
     ("stall-left", "left wheel not following"),
     ("stall-right", "right wheel not following"),
-    ("silent-left", "pose stale"),
-    ("silent-right", "pose stale"),
+    # A silent node stops both its estimates and its heartbeats: whichever limit a stalled
+    # cycle finds passed first names it.
+    ("silent-left", "pose stale|node 0 (left): no heartbeat"),
+    ("silent-right", "pose stale|node 1 (right): no heartbeat"),
     ("idle-left", "left closed-loop control on its own"),
     ("idle-right", "left closed-loop control on its own"),
     ("reboot-left", "pose stale"),  # a rebooting axis is silent for a second
@@ -268,7 +270,8 @@ def test_fault(case: Case, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caps
 
     # The cause is named, and the exit code says what kind of ending it was.
     named = [summary.ended_by, *summary.failsafes]
-    assert any(case.cause in text for text in named), (case.cause, named)
+    causes = case.cause.split("|")
+    assert any(cause in text for text in named for cause in causes), (case.cause, named)
     assert summary.exit_code == case.exit_code, (summary.exit_code, named)
 
     # No non-finite or over-limit command; every exit decelerates within the limits, to zero.
@@ -287,7 +290,8 @@ def test_fault(case: Case, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caps
     assert recorded[0]["failsafes"] == summary.failsafes
     assert log["/state"][-1]["to_state"] == "idle"
     if case.exit_code != EXIT_OK:
-        assert any(case.cause in event["cause"] for event in log.get("/failsafe", [])), log.get("/failsafe")
+        assert any(cause in event["cause"] for event in log.get("/failsafe", []) for cause in causes), \
+            log.get("/failsafe")
     if case.log_commands_complete:
         assert log.get("/wheels/command"), "no command was recorded"
         assert log["/wheels/command"][-1]["v_mps"] == 0.0
