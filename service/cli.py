@@ -260,6 +260,40 @@ def cmd_sim(rest: list[str]) -> int:
 # --- the parser -----------------------------------------------------------------------
 
 
+def cmd_mavlink_setup_signing(args: argparse.Namespace) -> int:
+    """Put the config's (or --key's) signing key on the autopilot, or turn signing off (--disable)."""
+    import asyncio
+
+    from drivers.ardupilot.signing_setup import disable_signing, setup_signing
+    from drivers.interfaces import DriverError
+    from drivers.mavlink.signing import load_key
+    from service.config import load_daemon_config, resolve_path
+
+    config, base_dir, _ = load_daemon_config(args.config)
+    mav = config.mavlink
+    endpoint = args.endpoint or mav.endpoint
+    key_name = str(args.key) if args.key else mav.signing_key_file
+    ids = {"source_system": mav.source_system, "source_component": mav.source_component,
+           "target_system": mav.target_system, "target_component": mav.target_component or 1,
+           "link_id": mav.signing_link_id, "timeout_s": args.timeout}
+    try:
+        current = load_key(args.current_key) if args.current_key else None
+        if args.disable:
+            if current is None:
+                raise ConfigError("--disable needs --current-key: a signing vehicle only listens to its key")
+            said = asyncio.run(disable_signing(endpoint, current, **ids))
+        else:
+            if key_name is None:
+                raise ConfigError("no key: set mavlink.signing_key_file in the config or give --key FILE")
+            key = load_key(resolve_path(key_name, base_dir) if not args.key else args.key)
+            said = asyncio.run(setup_signing(endpoint, key, current_key=current, **ids))
+    except DriverError as exc:
+        print(f"neurotrack mavlink setup-signing: {exc}", file=sys.stderr)
+        return 1
+    print(said)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="neurotrack", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -285,6 +319,22 @@ def build_parser() -> argparse.ArgumentParser:
     scenario.add_argument("--mcap", type=Path, nargs="?", const=Path("logs"), default=None,
                           help="also record the run to MCAP in this folder (default logs/)")
     scenario.set_defaults(func=cmd_scenario)
+
+    mav_parser = verbs.add_parser("mavlink", help="MAVLink set-up tasks on the autopilot")
+    mav_verbs = mav_parser.add_subparsers(dest="mavlink_verb", required=True)
+    signing = mav_verbs.add_parser(
+        "setup-signing", help="store the signing key on the autopilot (SETUP_SIGNING, while disarmed) and check "
+        "that its frames are then signed with it")
+    signing.add_argument("--config", type=Path, default=None, help="the daemon's YAML config (its mavlink section: "
+                         "endpoint, ids, signing_key_file)")
+    signing.add_argument("--endpoint", default=None, help="override mavlink.endpoint (e.g. tcp:127.0.0.1:5761)")
+    signing.add_argument("--key", type=Path, default=None, help="the key file to store (default: "
+                         "mavlink.signing_key_file)")
+    signing.add_argument("--current-key", type=Path, default=None, help="the key the autopilot signs with now, "
+                         "if it already signs")
+    signing.add_argument("--disable", action="store_true", help="turn signing off (needs --current-key)")
+    signing.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the vehicle each step")
+    signing.set_defaults(func=cmd_mavlink_setup_signing)
 
     from service.recording import mcap_recovery, review
 

@@ -384,6 +384,50 @@ class MavlinkConfig(Model):
     command_retries: Annotated[int, Field(ge=0)] = Field(3, description="Resends of an unanswered COMMAND_LONG.")
     mission_timeout_s: PositiveFloat = Field(2.0, description="Mission protocol timeout per item.")
     mission_retries: Annotated[int, Field(ge=0)] = Field(5, description="Resends of an unanswered mission request.")
+    signing_key_file: str | None = Field(
+        None, description="MAVLink 2 signing: a file holding the 32-byte secret as 64 hex digits (or 32 raw bytes), "
+        "owned by the daemon's user and readable by nobody else (chmod 600), else start-up fails. With it, every "
+        "frame we send is signed and every unsigned, wrongly signed or replayed frame is refused and counted. "
+        "The key is never logged nor recorded (a fingerprint is). Put the same key on the autopilot with "
+        "`neurotrack mavlink setup-signing`. None: unsigned (anyone on the network can steer the rover).")
+    signing_link_id: Annotated[int, Field(ge=0, le=255)] = Field(
+        1, description="Our signing link id. The autopilot keeps a timestamp per (link id, system, component): "
+        "two signers sharing our system/component ids need different link ids.")
+    peer_address: str | None = Field(
+        None, description="udpin only: the vehicle's HOST:PORT. Given: only datagrams from there are read and "
+        "replies go only there. None: bind to the address of the first valid autopilot HEARTBEAT (signed when "
+        "signing is on). Datagrams from any other address are counted and dropped unread.")
+    rebind_after_silence_s: PositiveFloat = Field(
+        5.0, description="udpin with signing and no peer_address: a learned binding moves to a new address only "
+        "after the bound one has been silent this long and the new one sends a correctly signed, new autopilot "
+        "HEARTBEAT (the vehicle's IP changed). Without signing the binding never moves: restart the daemon.")
+    link_lost_s: PositiveFloat | None = Field(
+        None, description="Nothing valid from the vehicle for this long: the failsafe names the lost link (with "
+        "the endpoint and how long) rather than a stale pose. None: 0.8 x failsafe.pose_stale_s when the autopilot "
+        "gives the pose, else heartbeat_timeout_s. A TCP or serial link that drops is named at once.")
+    min_stream_rate_hz: PositiveFloat | None = Field(
+        None, description="The least LOCAL_POSITION_NED and ATTITUDE rate, as measured at the receiver, to start "
+        "with: measured below it, start-up fails saying so. None: 0.5 x stream_rate_hz.")
+    after_reboot: Literal["refuse_changes", "take_new"] = Field(
+        "refuse_changes", description="After an autopilot reboot the mission and origin are read again and "
+        "compared with those of the start. refuse_changes: a changed one keeps the failsafe up (the run ends). "
+        "take_new: carry on with the new ones only if the path was not taken from the mission.")
+
+    @model_validator(mode="after")
+    def _peer_address_is_host_port(self) -> MavlinkConfig:
+        if self.peer_address is not None:
+            if not self.endpoint.startswith("udpin:"):
+                raise ValueError(f"peer_address is for a udpin endpoint, not {self.endpoint!r}")
+            host, sep, port = self.peer_address.rpartition(":")
+            if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+                raise ValueError(f"peer_address {self.peer_address!r}: expected HOST:PORT")
+        return self
+
+    def peer(self) -> tuple[str, int] | None:
+        if self.peer_address is None:
+            return None
+        host, _, port = self.peer_address.rpartition(":")
+        return host, int(port)
 
 
 class MissionReference(Model):

@@ -46,13 +46,26 @@ def _odrive_link(config: DaemonConfig, base_dir: Path, tap: RawTap | None) -> Li
         gear_ratio=can.gear_ratio, heartbeat_timeout_s=can.heartbeat_timeout_s, tap=tap)
 
 
-def _mavlink_link(config: DaemonConfig, tap: RawTap | None) -> Link:
+def _mavlink_link(config: DaemonConfig, base_dir: Path, tap: RawTap | None) -> Link:
     from drivers.mavlink import MavlinkLink
+    from drivers.mavlink.signing import load_key
 
     mav = config.mavlink
+    key = load_key(resolve_path(mav.signing_key_file, base_dir)) if mav.signing_key_file else None
     return MavlinkLink(endpoint=mav.endpoint, source_system=mav.source_system,
                        source_component=mav.source_component, target_system=mav.target_system,
-                       target_component=mav.target_component, tap=tap)
+                       target_component=mav.target_component, tap=tap, signing_key=key,
+                       signing_link_id=mav.signing_link_id, peer_address=mav.peer(),
+                       rebind_after_silence_s=mav.rebind_after_silence_s, link_lost_s=link_lost_s(config))
+
+
+def link_lost_s(config: DaemonConfig) -> float:
+    """How long the MAVLink link may be silent before it counts as lost (see MavlinkConfig.link_lost_s)."""
+    if config.mavlink.link_lost_s is not None:
+        return config.mavlink.link_lost_s
+    if config.pose_source.kind == "mavlink":
+        return 0.8 * config.failsafe.pose_stale_s
+    return config.mavlink.heartbeat_timeout_s
 
 
 def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) -> Assembly:
@@ -64,7 +77,7 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
     if needs_can:
         links["can"] = _odrive_link(config, base_dir, tap)
     if needs_mavlink:
-        links["mavlink"] = _mavlink_link(config, tap)
+        links["mavlink"] = _mavlink_link(config, base_dir, tap)
 
     mavlink_link: MavlinkLink | None = None
     if needs_mavlink:

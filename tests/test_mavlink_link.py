@@ -185,7 +185,8 @@ def test_udpin_keeps_answering_the_target_not_a_gcs() -> None:
             vehicle.received.clear()
             await vehicle.wait_for("HEARTBEAT")
             assert gcs.received == []
-            assert link.counters()["rx_other_system"] == 1
+            # Bound to the vehicle's address: the GCS's datagram is dropped unread.
+            assert link.counters()["rx_other_address"] == 1
 
     run(main())
 

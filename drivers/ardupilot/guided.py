@@ -140,6 +140,9 @@ class GuidedVelocity(Actuator):
             log.warning("%s: stopping the autopilot failed: %s", self.name, exc)
 
     def fault(self) -> Fault | None:
+        link_fault = self._link.fault()
+        if link_fault is not None:
+            return link_fault
         age = self._monitor.heartbeat_age_s(time.monotonic())
         if age is None:
             return Fault("no autopilot heartbeat heard yet")

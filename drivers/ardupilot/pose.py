@@ -143,6 +143,9 @@ class AutopilotPose(PoseSource):
         return self._latest
 
     def fault(self) -> Fault | None:
+        link_fault = self._link.fault()
+        if link_fault is not None:  # named as what it is, before the pose goes stale
+            return link_fault
         if self._reboot_fault is not None:
             return self._reboot_fault
         flags = self._monitor.ekf_flags

@@ -23,10 +23,11 @@ from typing import Any, Self
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from drivers.interfaces import DriverInitError, DriverTimeoutError, Link, RawTap
+from drivers.interfaces import DriverInitError, DriverTimeoutError, Fault, Link, RawTap
 from drivers.mavlink.endpoints import parse_endpoint
 from drivers.mavlink.framing import MavlinkFramer
 from drivers.mavlink.names import TOPIC_RX, TOPIC_TX, MavMessage, MessageCallback, command_name
+from drivers.mavlink.signing import Signer, SigningKey
 from drivers.mavlink.transports import (
     DEFAULT_MAX_TX_BUFFER_BYTES,
     Counters,
@@ -81,7 +82,12 @@ _COUNTER_NAMES = (
     "tx_messages", "tx_dropped", "tx_encode_errors", "tx_no_peer",
     "callback_errors", "tap_errors", "service_errors", "udp_errors",
     "tcp_connects", "tcp_disconnects", "tcp_connect_failures", "serial_errors",
+    "rx_unsigned", "rx_bad_signature", "rx_replayed", "rx_stale_new_stream",
+    "rx_other_address", "rx_other_address_bytes", "rx_before_bound", "peer_binds",
 )
+
+#: Foreign UDP addresses logged by name at most this many (a spoofer can use many).
+_MAX_FOREIGN_ADDRESSES_LOGGED = 16
 
 
 class MavlinkLink(Link):
@@ -92,6 +98,24 @@ class MavlinkLink(Link):
     transport alive, and runs the services the roles registered with
     :meth:`add_service`. ``target_component`` 0 accepts every component of
     the target system.
+
+    Signing (``signing_key``): every frame we send is signed with link id ``signing_link_id``, and
+    every frame received must be correctly signed and new (:mod:`drivers.mavlink.signing`); the
+    others are counted (``rx_unsigned``, ``rx_bad_signature``, ``rx_replayed``,
+    ``rx_stale_new_stream``) and never reach a subscriber.
+
+    One vehicle, one address (``udpin``): the link binds to ``peer_address`` when given, else to the
+    address the target's first valid autopilot HEARTBEAT came from (signed, when signing is on).
+    Until then nothing goes out and nothing reaches a subscriber (``rx_before_bound``); after it,
+    datagrams from any other address are counted (``rx_other_address``) and dropped unread, whatever
+    system id they claim. A learned binding moves to a new address only when signing is on, the bound
+    address has been silent for ``rebind_after_silence_s``, and the new address sends a correctly
+    signed, new autopilot HEARTBEAT: sending more does not help anyone without the key. Without
+    signing a learned address holds for the life of the link (restart the daemon, or configure
+    ``peer_address``, to change it).
+
+    :meth:`fault` names a lost link: a TCP or serial connection down, or nothing valid from the
+    target for ``link_lost_s``.
     """
 
     name = "mavlink"
@@ -107,6 +131,11 @@ class MavlinkLink(Link):
         heartbeat_period_s: float = 1.0,
         *,
         max_tx_buffer_bytes: int = DEFAULT_MAX_TX_BUFFER_BYTES,
+        signing_key: SigningKey | None = None,
+        signing_link_id: int = 1,
+        peer_address: tuple[str, int] | None = None,
+        rebind_after_silence_s: float = 5.0,
+        link_lost_s: float = 1.0,
     ) -> None:
         for what, value, lowest in (("source_system", source_system, 1),
                                     ("source_component", source_component, 1),
@@ -124,9 +153,26 @@ class MavlinkLink(Link):
         self._tap = tap
         self._heartbeat_period_s = heartbeat_period_s
         self._max_tx_buffer_bytes = max_tx_buffer_bytes
+        if not link_lost_s > 0.0:
+            raise ValueError(f"MavlinkLink: link_lost_s must be > 0, got {link_lost_s!r}")
+        if peer_address is not None and self.endpoint.kind != "udpin":
+            raise ValueError(f"MavlinkLink: peer_address is for udpin endpoints, not {self.endpoint}")
+        self._link_lost_s = link_lost_s
+        self._rebind_after_silence_s = rebind_after_silence_s
+        # Two pymavlink objects: the encoder signs what it packs; the decoder has no key, so that
+        # signatures are checked by our Signer (see drivers.mavlink.signing for why).
         self._mav = mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
-        self._mav.robust_parsing = True
-        self._framer = MavlinkFramer(self._mav)
+        self._decoder = mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
+        self._decoder.robust_parsing = True
+        self._framer = MavlinkFramer(self._decoder)
+        self._signer = Signer(signing_key, self._mav, signing_link_id) if signing_key is not None else None
+        self._binds = self.endpoint.kind == "udpin"
+        self._peer_fixed = peer_address is not None
+        self._peer: tuple[str, int] | None = peer_address
+        self._peer_heard_s: float | None = None
+        self._foreign_addresses: set[Any] = set()
+        self._rejections_logged: set[str] = set()
+        self._last_valid_rx_s: float | None = None
         self._counters = Counters(_COUNTER_NAMES)
         self._subscribers: dict[str, list[MessageCallback]] = {}
         self._services: list[tuple[str, Callable[[], Awaitable[None]]]] = []
@@ -156,9 +202,14 @@ class MavlinkLink(Link):
             transport = SerialTransport(self, self.endpoint, self._max_tx_buffer_bytes)
         await transport.open()
         self._transport = transport
-        log.info("MAVLink %s open: we are %d/%d, following system %d component %s",
+        if self._peer is not None:
+            transport.set_peer(self._peer)
+        log.info("MAVLink %s open: we are %d/%d, following system %d component %s; %s; %s",
                  self.endpoint, self.source_system, self.source_component, self.target_system,
-                 self.target_component or "any")
+                 self.target_component or "any",
+                 f"signing with {self._signer.key} as link {self._signer.link_id}" if self._signer else "unsigned",
+                 (f"bound to {_address(self._peer)}" if self._peer_fixed else "binding to the vehicle's first "
+                  "valid heartbeat") if self._binds else "one peer by connection")
 
     async def close(self) -> None:
         if self._is_closed:
@@ -230,6 +281,14 @@ class MavlinkLink(Link):
         """The bound UDP address (for ``udpin`` on port 0), else None."""
         return self._transport.local_address() if self._transport is not None else None
 
+    def signing_timestamp(self) -> int | None:
+        """Our signing timestamp now (10 µs units since 2015), None when not signing."""
+        return self._signer.timestamp if self._signer is not None else None
+
+    @property
+    def signing(self) -> bool:
+        return self._signer is not None
+
     def time_boot_ms(self) -> int:
         """Our own ``time_boot_ms`` for outgoing messages: ms since this link was made."""
         return int((time.monotonic() - self._created_monotonic_s) * 1000.0) & 0xFFFFFFFF
@@ -255,6 +314,8 @@ class MavlinkLink(Link):
         if self._transport is None or self._is_closed:
             self._counters.add("tx_dropped")
             return False
+        if self._signer is not None:
+            self._signer.before_send()
         try:
             data = msg.pack(self._mav)
         except Exception as exc:  # struct.error for a field out of range, TypeError for a wrong type
@@ -330,25 +391,33 @@ class MavlinkLink(Link):
     def _on_datagram(self, data: bytes, address: Any) -> None:
         now = time.monotonic()
         self._counters.add("rx_bytes", len(data))
-        messages = self._framer.feed(data, end_of_datagram=True)
-        from_target = any(m.get_srcSystem() == self.target_system for m in messages)
-        if messages and self._transport is not None:
-            self._transport.note_sender(address, from_target)
-        for msg in messages:
-            self._dispatch(msg, now)
+        if self._binds and self._peer is not None and address != self._peer and not self._may_rebind(now):
+            # Not the vehicle: not even decoded.
+            self._counters.add("rx_other_address")
+            self._counters.add("rx_other_address_bytes", len(data))
+            self._note_foreign_address(address)
+            return
+        for msg in self._framer.feed(data, end_of_datagram=True):
+            self._dispatch(msg, now, address)
 
     def _on_stream_data(self, data: bytes) -> None:
         now = time.monotonic()
         self._counters.add("rx_bytes", len(data))
         for msg in self._framer.feed(data):
-            self._dispatch(msg, now)
+            self._dispatch(msg, now, None)
 
-    def _dispatch(self, msg: MavMessage, now: float) -> None:
+    def _dispatch(self, msg: MavMessage, now: float, address: Any) -> None:
         msg_type: str = msg.get_type()
         self._counters.add("rx_messages")
         sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
         if self._tap is not None:
             self._emit_tap(TOPIC_RX, msg, now, sysid, compid)
+        if self._signer is not None:
+            rejection = self._signer.check(msg.get_msgbuf())
+            if rejection is not None:
+                self._counters.add(f"rx_{rejection}")
+                self._note_rejection(rejection, sysid, compid, msg_type, address)
+                return
         if sysid != self.target_system:
             self._counters.add("rx_other_system")
             self._note_foreign(sysid, compid, msg_type)
@@ -357,9 +426,14 @@ class MavlinkLink(Link):
             self._counters.add("rx_other_component")
             self._note_foreign(sysid, compid, msg_type)
             return
+        if self._binds and address != self._peer and not self._bind(msg, address, now):
+            return
         if not self._addressed_to_us(msg):
             self._counters.add("rx_not_for_us")
             return
+        self._last_valid_rx_s = now
+        if self._binds:
+            self._peer_heard_s = now
         for callback in tuple(self._subscribers.get(msg_type, ())):
             try:
                 callback(msg, now)
@@ -368,6 +442,89 @@ class MavlinkLink(Link):
                 if msg_type not in self._callback_errors_logged:
                     self._callback_errors_logged.add(msg_type)
                     log.exception("MAVLink: a %s subscriber failed (logged once; counted after)", msg_type)
+
+    # -- One vehicle, one address (udpin)
+
+    @property
+    def peer_address(self) -> tuple[str, int] | None:
+        """The address we reply to and take traffic from (``udpin``), None before binding."""
+        return self._peer
+
+    def _may_rebind(self, now: float) -> bool:
+        """A learned binding may move only with signing on and the bound address silent long enough."""
+        if self._peer_fixed or self._signer is None:
+            return False
+        heard = self._peer_heard_s
+        return heard is None or now - heard >= self._rebind_after_silence_s
+
+    def _bind(self, msg: MavMessage, address: Any, now: float) -> bool:
+        """Take ``address`` as the vehicle's if ``msg`` (from the target, signed when signing is on)
+        is its autopilot's HEARTBEAT; else count it and say no."""
+        is_autopilot_heartbeat = (msg.get_type() == "HEARTBEAT"
+                                  and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID)
+        if self._peer is None:
+            if not is_autopilot_heartbeat:
+                self._counters.add("rx_before_bound")
+                return False
+            log.info("MAVLink %s: bound to %s (the first%s autopilot HEARTBEAT of system %d); traffic from "
+                     "any other address is dropped", self.endpoint, _address(address),
+                     " signed" if self._signer else "", self.target_system)
+        else:
+            if not (is_autopilot_heartbeat and self._may_rebind(now)):
+                self._counters.add("rx_other_address")
+                self._note_foreign_address(address)
+                return False
+            silent_s = now - self._peer_heard_s if self._peer_heard_s is not None else math.inf
+            log.warning("MAVLink %s: the vehicle moved from %s to %s (a signed HEARTBEAT after %.1f s of "
+                        "silence from the old address); bound to the new one", self.endpoint,
+                        _address(self._peer), _address(address), silent_s)
+        self._peer = (str(address[0]), int(address[1]))
+        self._counters.add("peer_binds")
+        if self._transport is not None:
+            self._transport.set_peer(self._peer)
+        return True
+
+    def _note_foreign_address(self, address: Any) -> None:
+        if address in self._foreign_addresses or len(self._foreign_addresses) >= _MAX_FOREIGN_ADDRESSES_LOGGED:
+            return
+        self._foreign_addresses.add(address)
+        log.warning("MAVLink %s: dropping traffic from %s: bound to the vehicle at %s (counted in "
+                    "rx_other_address)", self.endpoint, _address(address), _address(self._peer))
+
+    def _note_rejection(self, rejection: str, sysid: int, compid: int, msg_type: str, address: Any) -> None:
+        if rejection in self._rejections_logged:
+            return
+        self._rejections_logged.add(rejection)
+        where = f" from {_address(address)}" if address is not None else ""
+        log.warning("MAVLink %s: refused a %s frame (%s) claiming system %d component %d%s; logged once, "
+                    "counted in rx_%s", self.endpoint, rejection.replace("_", " "), msg_type, sysid, compid,
+                    where, rejection)
+
+    # -- Liveness
+
+    def fault(self) -> Fault | None:
+        """A lost link, named with its endpoint and for how long; None while it is up (or before the
+        vehicle was first heard: start-up waits for it)."""
+        now = time.monotonic()
+        transport = self._transport
+        if transport is not None and transport.down_since_s is not None and self._last_valid_rx_s is not None:
+            return Fault(f"MAVLink link lost: {self.endpoint} down for {now - transport.down_since_s:.2f} s "
+                         f"({transport.down_why})")
+        if self._last_valid_rx_s is None:
+            return None
+        silent_s = now - self._last_valid_rx_s
+        if silent_s <= self._link_lost_s:
+            return None
+        peer = f" from {_address(self._peer)}" if self._peer is not None else ""
+        refused = self._refused_total()
+        return Fault(f"MAVLink link lost: nothing valid from system {self.target_system}{peer} on {self.endpoint} "
+                     f"for {silent_s:.2f} s (limit {self._link_lost_s:g} s)"
+                     + (f"; {refused} frames refused so far (signature or address)" if refused else ""))
+
+    def _refused_total(self) -> int:
+        values = self._counters.snapshot()
+        return sum(values.get(name, 0) for name in ("rx_unsigned", "rx_bad_signature", "rx_replayed",
+                                                     "rx_stale_new_stream", "rx_other_address"))
 
     def _addressed_to_us(self, msg: MavMessage) -> bool:
         target_system = getattr(msg, "target_system", 0)
@@ -389,6 +546,8 @@ class MavlinkLink(Link):
         try:
             fields = msg.to_dict()
             fields.pop("mavpackettype", None)
+            if "secret_key" in fields:  # SETUP_SIGNING: the key is never recorded
+                fields["secret_key"] = "<not recorded>"
             record = {
                 "t_monotonic_s": t,
                 "msg_type": msg.get_type(),
@@ -402,6 +561,10 @@ class MavlinkLink(Link):
         except Exception:
             self._counters.add("tap_errors")
             log.debug("MAVLink tap failed", exc_info=True)
+
+
+def _address(address: Any) -> str:
+    return f"{address[0]}:{address[1]}" if address is not None else "-"
 
 
 def _json_safe(value: Any) -> Any:

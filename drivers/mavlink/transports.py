@@ -11,6 +11,7 @@ import logging
 import os
 import socket
 import termios
+import time
 from collections.abc import Iterable
 from typing import TYPE_CHECKING, Any
 
@@ -48,6 +49,9 @@ class Transport:
         self._endpoint = endpoint
         self._max_tx_buffer_bytes = max_tx_buffer_bytes
         self._closing = False
+        #: Monotonic time the connection went down and has not come back (TCP, serial), else None.
+        self.down_since_s: float | None = None
+        self.down_why = ""
 
     async def open(self) -> None:
         raise NotImplementedError
@@ -66,8 +70,8 @@ class Transport:
     def local_address(self) -> tuple[str, int] | None:
         return None
 
-    def note_sender(self, address: Any, from_target: bool) -> None:
-        """A datagram from ``address`` was decoded (UDP only)."""
+    def set_peer(self, address: Any) -> None:
+        """Reply to ``address`` from now on (``udpin`` only: the link decides whom to bind to)."""
 
 
 class _DatagramProtocol(asyncio.DatagramProtocol):
@@ -87,7 +91,6 @@ class UdpTransport(Transport):
         self._listen = endpoint.kind == "udpin"
         self._transport: asyncio.DatagramTransport | None = None
         self._peer: Any = None
-        self._peer_is_target = False
         self._closed = asyncio.Event()
 
     async def open(self) -> None:
@@ -112,15 +115,8 @@ class UdpTransport(Transport):
         self._link._counters.add("udp_errors")
         log.debug("MAVLink %s: socket error %s", self._endpoint, exc)
 
-    def note_sender(self, address: Any, from_target: bool) -> None:
-        if not self._listen:
-            return
-        if from_target:
-            if address != self._peer:
-                log.info("MAVLink %s: replying to %s (the target system)", self._endpoint, address)
-            self._peer = address
-            self._peer_is_target = True
-        elif not self._peer_is_target:
+    def set_peer(self, address: Any) -> None:
+        if self._listen:
             self._peer = address
 
     def write(self, data: bytes) -> bool:
@@ -190,6 +186,7 @@ class TcpTransport(Transport):
         self._link._framer.reset()
         self._transport, self._protocol = transport, protocol
         self._link._counters.add("tcp_connects")
+        self.down_since_s = None
         self._failures_logged = 0
         log.info("MAVLink %s: connected", self._endpoint)
 
@@ -199,6 +196,7 @@ class TcpTransport(Transport):
         except socket.gaierror as exc:
             raise DriverInitError(f"MAVLink {self._endpoint}: cannot resolve host: {exc}") from exc
         except (OSError, TimeoutError) as exc:
+            self.down_since_s, self.down_why = time.monotonic(), f"cannot connect: {exc}"
             log.warning("MAVLink %s: cannot connect yet (%s); retrying in the background", self._endpoint, exc)
 
     def on_data(self, data: bytes) -> None:
@@ -235,6 +233,7 @@ class TcpTransport(Transport):
             if self._closing:
                 break
             self._link._counters.add("tcp_disconnects")
+            self.down_since_s, self.down_why = time.monotonic(), "connection lost"
             log.warning("MAVLink %s: connection lost; reconnecting", self._endpoint)
             await asyncio.sleep(self.INITIAL_BACKOFF_S)
         await self._closed.wait()
@@ -280,6 +279,7 @@ class SerialTransport(Transport):
         self._pending.clear()
         self._link._framer.reset()
         self._loop.add_reader(fd, self._on_readable)
+        self.down_since_s = None
         log.info("MAVLink %s: serial port open", self._endpoint)
 
     def _on_readable(self) -> None:
@@ -333,6 +333,7 @@ class SerialTransport(Transport):
             return
         log.warning("MAVLink %s: %s; reopening", self._endpoint, why)
         self._link._counters.add("serial_errors")
+        self.down_since_s, self.down_why = time.monotonic(), why
         self._release_fd()
         self._failed.set()
 
