@@ -103,6 +103,11 @@ class VehicleSimOptions:
     mission: tuple[MissionWaypoint, ...] = ()
     faults: tuple[FaultSpec, ...] = ()
     initial_mode: int = MODE_MANUAL
+    #: A 32-byte MAVLink 2 signing key, as if stored by SETUP_SIGNING: then every frame it sends is
+    #: signed (link id ``signing_link_id``) and unsigned, wrongly signed or replayed frames are dropped
+    #: without an answer and counted in ``SimulatedRover.refused``, as ArduPilot does on serial1 and up.
+    signing_key: bytes | None = field(default=None, repr=False)
+    signing_link_id: int = 1
 
     def __post_init__(self) -> None:
         checks = (("startup_delay_s", self.startup_delay_s >= 0.0),

@@ -52,6 +52,7 @@ from typing import Any, Self
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from drivers.mavlink.signing import Signer, SigningKey
 from service.tracking.kinematics import wheel_speeds_from_twist
 from service.tracking.types import Pose2D, wrap_angle_rad
 from sim.mavlink_vehicle.endpoint import VehicleEndpoint
@@ -135,7 +136,14 @@ class SimulatedRover:
         self.options = options
         self.plant = DiffDrivePlant(options.plant, options.initial_pose)
         self._mav = mavlink.MAVLink(None, srcSystem=options.system_id, srcComponent=options.component_id)
-        self._endpoint = VehicleEndpoint(options.endpoint, self._mav, self._on_message)
+        # The decoder has no key: signatures are checked by the Signer (as the daemon does).
+        self._decoder = mavlink.MAVLink(None)
+        self._decoder.robust_parsing = True
+        self._signer = (Signer(SigningKey(options.signing_key), self._mav, options.signing_link_id)
+                        if options.signing_key is not None else None)
+        #: Frames dropped for their signature, by reason (unsigned, bad_signature, replayed, ...).
+        self.refused: Counter[str] = Counter()
+        self._endpoint = VehicleEndpoint(options.endpoint, self._decoder, self._on_message)
         self._task: asyncio.Task[None] | None = None
         self._start_s = 0.0
         self._boot_s = 0.0
@@ -386,6 +394,8 @@ class SimulatedRover:
     def _send(self, msg: Any) -> None:
         if self.link_lost:
             return
+        if self._signer is not None:
+            self._signer.before_send()
         data = msg.pack(self._mav)
         self._mav.seq = (self._mav.seq + 1) % 256
         self.sent[msg.get_type()] += 1
@@ -479,6 +489,11 @@ class SimulatedRover:
     # -- Receiving
 
     def _on_message(self, msg: Any, peer: Any) -> None:
+        if self._signer is not None:
+            rejection = self._signer.check(msg.get_msgbuf())
+            if rejection is not None:
+                self.refused[rejection] += 1
+                return
         try:
             self._handle(msg)
         except Exception:  # the simulator must not die of a message it does not like
