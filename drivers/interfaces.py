@@ -62,6 +62,9 @@ class Fault:
 
     cause: str
     takeover: bool = False
+    #: It cannot clear by itself (a stream rate below the minimum, a changed mission after a reboot):
+    #: start-up fails at once naming it, rather than waiting out its timeout.
+    permanent: bool = False
 
 
 class Link(abc.ABC):

@@ -270,7 +270,10 @@ class ControlLoop:
     async def _first_pose(self) -> PoseSample:
         while True:
             sample = self.pose_source.latest()
-            if sample is not None and self.pose_source.fault() is None:
+            fault = self.pose_source.fault()
+            if fault is not None and fault.permanent:
+                raise StartupError(f"{self.pose_source.name}: {fault.cause}")
+            if sample is not None and fault is None:
                 return sample
             await asyncio.sleep(self.period_s)
 

@@ -102,9 +102,13 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
         from drivers.ardupilot import AutopilotPose
 
         assert mavlink_link is not None
+        # EKF_STATUS_REPORT doubles as the link's pulse when the pose streams stop: at three or more
+        # per link_lost_s, silence of everything means the link, and a pose alone stopping is a stale pose.
         pose_source = AutopilotPose(mavlink_link, stream_rate_hz=config.mavlink.stream_rate_hz,
                                     command_timeout_s=config.mavlink.command_timeout_s,
-                                    command_retries=config.mavlink.command_retries)
+                                    command_retries=config.mavlink.command_retries,
+                                    ekf_status_rate_hz=max(2.0, 3.0 / link_lost_s(config)),
+                                    min_stream_rate_hz=config.mavlink.min_stream_rate_hz)
 
     actuator: Actuator
     if config.actuator.kind == "odrive":

@@ -48,8 +48,8 @@ async def eventually(condition: Callable[[], bool], what: str, timeout_s: float 
 
 
 @contextlib.asynccontextmanager
-async def running_link(endpoint: str) -> AsyncIterator[MavlinkLink]:
-    link = MavlinkLink(endpoint, 1, 191, 1, 1, heartbeat_period_s=0.2)
+async def running_link(endpoint: str, **options: Any) -> AsyncIterator[MavlinkLink]:
+    link = MavlinkLink(endpoint, 1, 191, 1, 1, heartbeat_period_s=0.2, **options)
     async with link:
         task = asyncio.create_task(link.run())
         try:
@@ -165,6 +165,10 @@ async def raw_autopilot(link: MavlinkLink, sysid: int = 1) -> RawAutopilot:
     assert address is not None
     _, peer = await asyncio.get_running_loop().create_datagram_endpoint(
         lambda: RawAutopilot(sysid), remote_addr=address)
+    # The link takes traffic only from the address of the vehicle's first autopilot HEARTBEAT.
+    peer.send(peer.mav.heartbeat_encode(mavlink.MAV_TYPE_GROUND_ROVER, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                        0, 0, mavlink.MAV_STATE_STANDBY))
+    await eventually(lambda: link.peer_address is not None, "the link to bind")
     return peer
 
 
@@ -252,7 +256,8 @@ def test_autopilot_reboot_is_a_fault_until_the_pose_is_fresh_and_the_ekf_ready()
 
 def test_a_fast_reboot_is_seen_from_the_clock_falling_behind() -> None:
     async def main() -> None:
-        async with running_link("udpin:127.0.0.1:0") as link:
+        # The hand-made autopilot falls silent for a second: not a lost link here.
+        async with running_link("udpin:127.0.0.1:0", link_lost_s=5.0) as link:
             pose = AutopilotPose(link, reboot_clock_jump_s=0.5)
             ap = await raw_autopilot(link)
             ap.position(1000, 0.0, 0.0)
@@ -294,7 +299,8 @@ def test_a_rogue_vehicle_on_the_same_socket_is_never_the_pose() -> None:
                 assert pose.counters()["poses"] >= 10
                 assert all(abs(p.x_m) < 1e-3 for p in seen)
                 assert rogue.sent["LOCAL_POSITION_NED"] >= 10  # it was talking all along
-                assert link.counters()["rx_other_system"] >= 10
+                # From another address: dropped unread, whatever system it claims.
+                assert link.counters()["rx_other_address"] >= 10
                 assert rogue.received["COMMAND_LONG"] == 0     # and was never asked anything
 
     run(main())
@@ -402,7 +408,7 @@ def test_pilot_disarming_is_a_takeover_fault() -> None:
     run(main())
 
 
-def test_heartbeat_lost_is_a_fault() -> None:
+def test_heartbeat_lost_is_a_fault_named_as_the_lost_link() -> None:
     async def main() -> None:
         async with vehicle_and_link() as (rover, link):
             actuator = GuidedVelocity(link, set_guided_and_arm=True, heartbeat_timeout_s=1.0)
@@ -412,7 +418,9 @@ def test_heartbeat_lost_is_a_fault() -> None:
             rover.set_link_lost(True)
             await eventually(lambda: actuator.fault() is not None, "the heartbeat fault")
             fault = actuator.fault()
-            assert fault is not None and "heartbeat lost" in fault.cause and not fault.takeover
+            # Everything stopped, not only the heartbeat: the link is named, with its endpoint.
+            assert fault is not None and not fault.takeover
+            assert "MAVLink link lost: nothing valid from system 1" in fault.cause and "udpin:" in fault.cause
             await actuator.disarm()  # on a dead link: best effort, no exception
             rover.set_link_lost(False)
             await eventually(lambda: actuator.fault() is None, "the heartbeat to come back")

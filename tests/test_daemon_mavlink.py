@@ -84,10 +84,30 @@ def test_pilot_switching_to_hold_stops_the_commands_and_is_reported() -> None:
     assert vehicle.mode == 4
 
 
-def test_vehicle_link_loss_is_a_failsafe() -> None:
+def test_vehicle_link_loss_is_a_failsafe_named_as_a_lost_link() -> None:
     summary, _, _ = run_against_vehicle(faults=("linkloss@4",))
     assert summary.exit_code == 1
-    assert any("stale" in cause or "heartbeat" in cause for cause in summary.failsafes), summary.failsafes
+    # The cause is the link, with its endpoint and how long it has been down, not "pose stale".
+    assert summary.failsafes and "MAVLink link lost: tcp:127.0.0.1:" in summary.failsafes[0], summary.failsafes
+    assert "down for" in summary.failsafes[0] and "stale" not in summary.failsafes[0]
+
+
+def test_a_silent_udp_link_is_named_as_a_lost_link_too() -> None:
+    port = free_tcp_port()
+
+    async def scenario() -> RunSummary:
+        import dataclasses
+
+        options = dataclasses.replace(vehicle_options(port, ("linkloss@4",)), endpoint=f"udpout:127.0.0.1:{port}")
+        async with SimulatedRover(options):
+            return await run_daemon(daemon_config(port, mavlink={"endpoint": f"udpin:127.0.0.1:{port}"}),
+                                    CONFIG_DIR, "test", "test config")
+
+    summary = asyncio.run(asyncio.wait_for(scenario(), 120.0))
+    assert summary.exit_code == 1
+    cause = summary.failsafes[0]
+    assert "MAVLink link lost: nothing valid from system 1 from 127.0.0.1:" in cause, summary.failsafes
+    assert f"udpin:127.0.0.1:{port}" in cause and "stale" not in cause
 
 
 def test_a_pose_that_stops_is_stale() -> None:

@@ -104,6 +104,8 @@ class AutopilotPose(PoseSource):
         offset_window_s: float = 10.0,
         ekf_status_rate_hz: float = 2.0,
         rate_check_period_s: float = 5.0,
+        rate_measure_s: float = 2.0,
+        min_stream_rate_hz: float | None = None,
         name: str = "autopilot",
     ) -> None:
         if not stream_rate_hz > 0.0:
@@ -119,8 +121,14 @@ class AutopilotPose(PoseSource):
         self._reboot_clock_jump_s = reboot_clock_jump_s
         self._ekf_status_rate_hz = ekf_status_rate_hz
         self._rate_check_period_s = rate_check_period_s
+        self._rate_measure_s = rate_measure_s
+        self.min_stream_rate_hz = 0.5 * stream_rate_hz if min_stream_rate_hz is None else min_stream_rate_hz
+        self._arrivals: dict[str, deque[float]] = {"LOCAL_POSITION_NED": deque(maxlen=512),
+                                                   "ATTITUDE": deque(maxlen=512)}
+        #: The rate each pose stream arrives at, as measured here (None before the first measurement).
+        self.measured_rate_hz: dict[str, float | None] = {"LOCAL_POSITION_NED": None, "ATTITUDE": None}
+        self._rate_fault: Fault | None = None
         self._clock = _ClockOffset(offset_window_s)
-        self._positions_since_check = 0
         self._attitudes: deque[_Attitude] = deque(maxlen=16)
         self._pending: _Position | None = None
         self._last_time_boot_ms: dict[str, int | None] = {"LOCAL_POSITION_NED": None, "ATTITUDE": None}
@@ -146,6 +154,8 @@ class AutopilotPose(PoseSource):
         link_fault = self._link.fault()
         if link_fault is not None:  # named as what it is, before the pose goes stale
             return link_fault
+        if self._rate_fault is not None:
+            return self._rate_fault
         if self._reboot_fault is not None:
             return self._reboot_fault
         flags = self._monitor.ekf_flags
@@ -168,25 +178,63 @@ class AutopilotPose(PoseSource):
 
     async def _stream_service(self) -> None:
         await self._monitor.wait_for(lambda: self._monitor.heartbeat_monotonic_s is not None)
+        first = True
         while True:
             try:
                 await self._request_streams()
+                # What is granted is not what arrives (ArduPilot acks any rate, then caps it): measure.
+                await asyncio.sleep(self._rate_measure_s)
+                await self._act_on_measured_rates(at_start=first)
             except DriverTimeoutError as exc:
                 log.warning("%s: %s; asking again in 2 s", self.name, exc)
                 await asyncio.sleep(2.0)
                 continue
+            first = False
             self._rerequest.clear()
-            self._positions_since_check = 0
             while not self._rerequest.is_set():
                 try:
                     await asyncio.wait_for(self._rerequest.wait(), self._rate_check_period_s)
                 except TimeoutError:
                     self._check_stream_rate()
 
+    def _measure(self, msg_type: str, window_s: float) -> float:
+        """Arrivals per second of ``msg_type`` over the last ``window_s``."""
+        now = time.monotonic()
+        recent = [t for t in self._arrivals[msg_type] if t >= now - window_s]
+        if len(recent) < 2:
+            return 0.0
+        return (len(recent) - 1) / max(recent[-1] - recent[0], 1e-6)
+
+    async def _act_on_measured_rates(self, *, at_start: bool) -> None:
+        for msg_type, msg_id in (("LOCAL_POSITION_NED", mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
+                                 ("ATTITUDE", mavlink.MAVLINK_MSG_ID_ATTITUDE)):
+            measured_hz = self._measure(msg_type, self._rate_measure_s)
+            self.measured_rate_hz[msg_type] = measured_hz
+            granted = self.granted_rate_hz[msg_type]
+            log.info("%s: %s arrives at %.1f Hz (measured over %.1f s; asked %.1f Hz, granted %s)", self.name,
+                     msg_type, measured_hz, self._rate_measure_s, self.requested_rate_hz,
+                     f"{granted:.1f} Hz" if granted is not None else "none")
+            if measured_hz < self.min_stream_rate_hz:
+                granted_text = f"{granted:g} Hz" if granted is not None else "none"
+                cause = (f"{msg_type} arrives at {measured_hz:.1f} Hz, below the minimum of "
+                         f"{self.min_stream_rate_hz:g} Hz (mavlink.min_stream_rate_hz); asked "
+                         f"{self.requested_rate_hz:g} Hz, granted {granted_text} (ArduPilot streams at most "
+                         "0.8 x SCHED_LOOP_RATE, and a slow radio delivers less)")
+                if at_start:
+                    self._rate_fault = Fault(cause, permanent=True)
+                log.error("%s: %s", self.name, cause)
+                continue
+            if granted is not None and measured_hz < 0.9 * granted:
+                # Acked, but capped: ask for what arrives, so that what we believe is what we get.
+                log.warning("%s: %s granted at %.1f Hz but arrives at %.1f Hz; stepping the request down to it",
+                            self.name, msg_type, granted, measured_hz)
+                stepped = await self._request_rate(msg_type, msg_id, measured_hz)
+                self.granted_rate_hz[msg_type] = stepped if stepped is None else min(stepped, measured_hz)
+
     def _check_stream_rate(self) -> None:
+        measured_hz = self._measure("LOCAL_POSITION_NED", self._rate_check_period_s)
+        self.measured_rate_hz["LOCAL_POSITION_NED"] = measured_hz
         granted = self.granted_rate_hz["LOCAL_POSITION_NED"]
-        measured_hz = self._positions_since_check / self._rate_check_period_s
-        self._positions_since_check = 0
         if granted is not None and measured_hz < 0.5 * granted:
             log.warning("%s: LOCAL_POSITION_NED arrives at %.1f Hz, %.1f Hz was granted; asking again "
                         "(a GCS may have changed the stream rates)", self.name, measured_hz, granted)
@@ -275,7 +323,7 @@ class AutopilotPose(PoseSource):
         if not self._accept_time("LOCAL_POSITION_NED", time_boot_ms, t):
             return
         self._clock.add(t, time_boot_ms / 1000.0)
-        self._positions_since_check += 1
+        self._arrivals["LOCAL_POSITION_NED"].append(t)
         if self._pending is not None:
             self._counts["unpaired"] += 1
         self._pending = _Position(time_boot_ms, float(msg.x), float(msg.y), float(msg.vx), float(msg.vy))
@@ -289,6 +337,7 @@ class AutopilotPose(PoseSource):
         if not self._accept_time("ATTITUDE", time_boot_ms, t):
             return
         self._clock.add(t, time_boot_ms / 1000.0)
+        self._arrivals["ATTITUDE"].append(t)
         self._attitudes.append(_Attitude(time_boot_ms, float(msg.yaw), float(msg.yawspeed)))
         self._try_emit()
 
