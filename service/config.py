@@ -409,9 +409,12 @@ class MavlinkConfig(Model):
         None, description="The least LOCAL_POSITION_NED and ATTITUDE rate, as measured at the receiver, to start "
         "with: measured below it, start-up fails saying so. None: 0.5 x stream_rate_hz.")
     after_reboot: Literal["refuse_changes", "take_new"] = Field(
-        "refuse_changes", description="After an autopilot reboot the mission and origin are read again and "
-        "compared with those of the start. refuse_changes: a changed one keeps the failsafe up (the run ends). "
-        "take_new: carry on with the new ones only if the path was not taken from the mission.")
+        "refuse_changes", description="After an autopilot reboot (with the autopilot's pose) the origin, and the "
+        "mission when the path is the mission, are read again and compared with those of the start, before the "
+        "pose is trusted again. refuse_changes: a changed one is a failsafe that does not clear, naming what "
+        "changed (how far the origin moved, which item differs). take_new: a new origin is taken (a path from a "
+        "file is in the autopilot's local frame, so it then follows the new origin); a changed mission is "
+        "always refused, since the path was built from the old one.")
 
     @model_validator(mode="after")
     def _peer_address_is_host_port(self) -> MavlinkConfig:

@@ -147,9 +147,13 @@ class ControlLoop:
         reference = await self._await_ticking(self.reference_factory(first.pose), startup_deadline, "the path")
         while True:
             ended = await self._arm_and_track(reference)
-            if ended is None:  # a takeover ended and we resume
-                sample = self.pose_source.latest()
-                assert isinstance(reference, WaypointPath) and sample is not None
+            if ended is None:  # a takeover ended and we resume, on a pose that is trusted again
+                sample = await self._await_ticking(self._first_pose(),
+                                                   self.clock() + self.config.failsafe.startup_timeout_s,
+                                                   "a trusted pose to resume on")
+                if self.stop_requested or sample is None:
+                    return self._finish(EXIT_OK, self.stop_requested or "stopped")
+                assert isinstance(reference, WaypointPath)
                 reference = reference.remaining_from(sample.pose)
                 continue
             return

@@ -87,6 +87,14 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
         assert isinstance(link, MavlinkLink)
         mavlink_link = link
 
+    start_frame = None
+    if config.pose_source.kind == "mavlink":
+        from drivers.ardupilot.mission import StartFrame
+
+        assert mavlink_link is not None
+        start_frame = StartFrame(mavlink_link, take_new=config.mavlink.after_reboot == "take_new",
+                                 timeout_s=config.mavlink.mission_timeout_s, retries=config.mavlink.mission_retries)
+
     pose_source: PoseSource
     if config.pose_source.kind == "wheel_odometry":
         from drivers.odrive_can import OdriveCanLink, WheelOdometry
@@ -108,7 +116,8 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
                                     command_timeout_s=config.mavlink.command_timeout_s,
                                     command_retries=config.mavlink.command_retries,
                                     ekf_status_rate_hz=max(2.0, 3.0 / link_lost_s(config)),
-                                    min_stream_rate_hz=config.mavlink.min_stream_rate_hz)
+                                    min_stream_rate_hz=config.mavlink.min_stream_rate_hz,
+                                    after_reboot=start_frame.changes if start_frame is not None else None)
 
     actuator: Actuator
     if config.actuator.kind == "odrive":
@@ -132,11 +141,15 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
         mission_link: MavlinkLink = mavlink_link
 
         async def mission_reference(robot: Pose2D) -> Reference:
-            from drivers.ardupilot import download_mission, mission_to_local_polyline
+            from drivers.ardupilot import download_mission, read_origin, waypoints_to_local
 
             mav = config.mavlink
             items = await download_mission(mission_link, timeout_s=mav.mission_timeout_s, retries=mav.mission_retries)
-            points = await mission_to_local_polyline(mission_link, items)
+            origin = await read_origin(mission_link)
+            log.info("mission: origin %.7f, %.7f from %s", origin.lat_deg, origin.lon_deg, origin.source)
+            if start_frame is not None:
+                start_frame.remember(origin, items)
+            points = waypoints_to_local(items, origin)
             if path.start_from_robot:
                 points = [(robot.x_m, robot.y_m), *points]
             log.info("mission: %d waypoints -> a %d-point local polyline", len(items), len(points))
@@ -147,6 +160,16 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
         reference = build_reference(path, base_dir)
 
         async def fixed_reference(robot: Pose2D) -> Reference:
+            if start_frame is not None and mavlink_link is not None:
+                # The path is in the autopilot's local frame: remember its origin, to see it move at a reboot.
+                from drivers.ardupilot import read_origin
+                from drivers.interfaces import DriverError
+
+                try:
+                    start_frame.remember(await read_origin(mavlink_link))
+                except DriverError as exc:
+                    log.warning("the autopilot's origin is unknown (%s): a new origin after a reboot will not be "
+                                "seen", exc)
             return reference
 
         factory = fixed_reference

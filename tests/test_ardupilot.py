@@ -123,6 +123,40 @@ def test_pose_rates_are_requested_and_acked() -> None:
     run(main())
 
 
+def test_an_acked_but_capped_rate_is_measured_and_asked_for_again_at_what_arrives(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """As the real Rover 4.6 does: 50 Hz is ACCEPTED and 0.8 x SCHED_LOOP_RATE (here 20 Hz) arrives."""
+    async def main() -> None:
+        async with vehicle_and_link(sched_loop_rate_hz=25.0, accept_capped_rates=True) as (rover, link):
+            pose = AutopilotPose(link, stream_rate_hz=50.0, rate_measure_s=1.0, min_stream_rate_hz=2.0)
+            await eventually(lambda: pose.measured_rate_hz["ATTITUDE"] is not None, "a measured rate")
+            measured = pose.measured_rate_hz["LOCAL_POSITION_NED"]
+            assert measured is not None and 2.0 < measured < 0.9 * 50.0
+            granted = pose.granted_rate_hz["LOCAL_POSITION_NED"]
+            assert granted is not None and granted <= measured  # no longer believes 50 Hz
+            assert pose.fault() is None
+            interval_results = [r for c, r in rover.commands if c == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL]
+            assert mavlink.MAV_RESULT_DENIED not in interval_results
+
+    with caplog.at_level(logging.INFO, logger="drivers.ardupilot"):
+        run(main())
+    assert any("granted at 50.0 Hz but arrives at" in r.message for r in caplog.records)
+    assert any("LOCAL_POSITION_NED arrives at" in r.message and "asked 50.0 Hz" in r.message for r in caplog.records)
+
+
+def test_a_measured_rate_below_the_minimum_is_a_permanent_fault_naming_it() -> None:
+    async def main() -> None:
+        async with vehicle_and_link(sched_loop_rate_hz=25.0, accept_capped_rates=True) as (_, link):
+            pose = AutopilotPose(link, stream_rate_hz=50.0, rate_measure_s=1.0, min_stream_rate_hz=30.0)
+            await eventually(lambda: pose.fault() is not None and pose.fault().permanent,  # type: ignore[union-attr]
+                             "the rate fault")
+            fault = pose.fault()
+            assert fault is not None and "below the minimum of 30 Hz" in fault.cause
+            assert "mavlink.min_stream_rate_hz" in fault.cause
+
+    run(main())
+
+
 def test_a_refused_rate_steps_down_and_reports_the_granted_one(caplog: pytest.LogCaptureFixture) -> None:
     async def main() -> None:
         async with vehicle_and_link(sched_loop_rate_hz=50.0) as (rover, link):
@@ -571,3 +605,43 @@ def test_polyline_skips_home_and_non_waypoints_with_a_log_line(caplog: pytest.Lo
     assert lines["mission: skipped 1 item(s): MAV_CMD_NAV_SPLINE_WAYPOINT"] == logging.WARNING
     assert lines["mission: skipped 1 item(s): NAV_WAYPOINT in frame MAV_FRAME_LOCAL_NED"] == logging.WARNING
     assert lines["mission: skipped 1 item(s): NAV_WAYPOINT at latitude 0, longitude 0"] == logging.WARNING
+
+
+# --- After a reboot: mission and origin read again and compared ------------------------------
+
+@pytest.mark.parametrize("change", ["nothing", "origin", "mission"])
+def test_after_a_reboot_mission_and_origin_are_compared_and_a_change_is_refused(change: str) -> None:
+    from drivers.ardupilot.mission import StartFrame
+    from sim.mavlink_vehicle import MissionWaypoint, offset_location_e7
+
+    async def main() -> None:
+        lat_e7, lon_e7 = VehicleSimOptions().origin_e7
+        mission = (MissionWaypoint(*offset_location_e7(lat_e7, lon_e7, 5.0, 0.0)),)
+        async with vehicle_and_link(mission=mission) as (rover, link):
+            frame = StartFrame(link, timeout_s=0.5, retries=4)
+            pose = AutopilotPose(link, stream_rate_hz=10.0, after_reboot=frame.changes, rate_measure_s=0.5,
+                                 min_stream_rate_hz=1.0)
+            await eventually(lambda: pose.latest() is not None and pose.fault() is None, "a trusted pose")
+            frame.remember(await read_origin(link), await download_mission(link))
+            if change == "origin":
+                rover.plant.pose = Pose2D(3.0, 4.0, 0.0)  # the new EKF origin will be here, 5 m away
+            elif change == "mission":
+                rover.mission[1].x += 1000  # about 11 m north
+            rover.reboot(startup_delay_s=0.3)
+            await eventually(lambda: pose.counters()["reboots"] == 1, "the reboot to be seen")
+            if change == "nothing":
+                await eventually(lambda: pose.fault() is None and pose.latest() is not None,
+                                 "the pose trusted again", timeout_s=GUARD_S)
+                return
+            await eventually(lambda: pose.fault() is not None and pose.fault().permanent,  # type: ignore[union-attr]
+                             "the refusal")
+            fault = pose.fault()
+            assert fault is not None
+            if change == "origin":
+                assert "its origin moved 5.00 m" in fault.cause, fault.cause
+            else:
+                assert "its mission changed (item 1 was" in fault.cause, fault.cause
+            await asyncio.sleep(0.5)  # fresh poses keep coming: the refusal stays
+            assert pose.fault() is fault
+
+    run(main())

@@ -116,11 +116,44 @@ def test_a_pose_that_stops_is_stale() -> None:
     assert any("pose stale" in cause for cause in summary.failsafes), summary.failsafes
 
 
-def test_vehicle_reboot_is_a_failsafe() -> None:
+def test_vehicle_reboot_is_a_failsafe_named_as_a_reboot() -> None:
     summary, _, _ = run_against_vehicle(faults=("reboot@4",))
     assert summary.exit_code == 1
-    assert any("reboot" in cause or "stale" in cause or "heartbeat" in cause
-               for cause in summary.failsafes), summary.failsafes
+    assert summary.failsafes and "autopilot rebooted" in summary.failsafes[0], summary.failsafes
+
+
+def test_after_a_reboot_that_moved_the_origin_the_run_does_not_resume() -> None:
+    """A pilot hands control back after the reboot; the new EKF origin (where the rover stood) is refused."""
+    port = free_tcp_port()
+
+    async def scenario() -> RunSummary:
+        vehicle = SimulatedRover(vehicle_options(port, ("reboot@4",)))
+
+        async def pilot_hands_back() -> None:
+            while not (vehicle.mode == 15 and vehicle.armed):  # noqa: ASYNC110 (the simulator has no events)
+                await asyncio.sleep(0.05)
+            while vehicle.mode == 15:  # noqa: ASYNC110 (the reboot resets the mode)
+                await asyncio.sleep(0.05)
+            while not vehicle.ready:  # noqa: ASYNC110
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(1.0)
+            vehicle.pilot_set_mode(15)
+            vehicle.armed = True
+
+        async with vehicle:
+            pilot = asyncio.create_task(pilot_hands_back())
+            summary = await run_daemon(daemon_config(port, failsafe={"resume_after_takeover": True,
+                                                                     "startup_timeout_s": 15}),
+                                       CONFIG_DIR, "test", "test config")
+            pilot.cancel()
+        return summary
+
+    summary = asyncio.run(asyncio.wait_for(scenario(), 120.0))
+    states = [to for _, to, _ in summary.states]
+    assert states.count("tracking") == 1, summary.states
+    assert summary.exit_code != 0
+    causes = " | ".join([*summary.failsafes, summary.ended_by])
+    assert "its origin moved" in causes, causes
 
 
 def test_pose_from_the_autopilot_with_wheels_over_can_is_a_valid_combination() -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -209,3 +210,65 @@ def waypoints_to_local(
         log.log(level, "mission: skipped %d item(s): %s", count, kind)
     return polyline
 
+
+
+# --- After a reboot --------------------------------------------------------------------------
+
+class StartFrame:
+    """The origin (and, when the path is the mission, the mission) the run started with, to compare
+    with what the autopilot has after a reboot: a new EKF origin moves every local coordinate, and a
+    mission changed on the vehicle is another path.
+
+    :meth:`remember` takes what was read at the start; :meth:`changes` reads both again and says
+    what differs (empty when nothing does). ``take_new`` makes a changed origin the new baseline
+    instead (a changed mission is never taken over mid-run: the path was built from the old one).
+    """
+
+    def __init__(self, link: MavlinkLink, *, take_new: bool = False, timeout_s: float = 1.5,
+                 retries: int = 5) -> None:
+        self._link = link
+        self._take_new = take_new
+        self._timeout_s = timeout_s
+        self._retries = retries
+        self.origin: GeoOrigin | None = None
+        self.items: list[MissionItem] | None = None
+
+    def remember(self, origin: GeoOrigin, items: Sequence[MissionItem] | None = None) -> None:
+        self.origin = origin
+        self.items = list(items) if items is not None else None
+
+    async def changes(self) -> list[str]:
+        """What changed since :meth:`remember`; raises DriverTimeoutError/DriverOperationError when the
+        autopilot does not answer yet (ask again later)."""
+        if self.origin is None:
+            return []  # the run had not started: nothing to compare with
+        found: list[str] = []
+        origin = await read_origin(self._link, timeout_s=self._timeout_s, retries=self._retries)
+        if (origin.lat_e7, origin.lon_e7) != (self.origin.lat_e7, self.origin.lon_e7):
+            north_m, east_m = global_to_local_ne(self.origin, origin.lat_e7, origin.lon_e7)
+            moved = (f"its origin moved {math.hypot(north_m, east_m):.2f} m ({north_m:+.2f} m north, "
+                     f"{east_m:+.2f} m east: {origin.lat_deg:.7f}, {origin.lon_deg:.7f} from {origin.source})")
+            if self._take_new:
+                log.warning("after the reboot %s; taking the new origin (mavlink.after_reboot: take_new)", moved)
+                self.origin = origin
+            else:
+                found.append(moved)
+        if self.items is not None:
+            items = await download_mission(self._link, timeout_s=self._timeout_s, retries=self._retries)
+            difference = _mission_difference(self.items, items)
+            if difference:
+                found.append(f"its mission changed ({difference})")
+        return found
+
+
+def _mission_difference(before: Sequence[MissionItem], after: Sequence[MissionItem]) -> str | None:
+    if len(before) != len(after):
+        return f"{len(before)} items before, {len(after)} now"
+    for old, new in zip(before, after, strict=True):
+        if old.seq == 0:
+            continue  # home: ArduPilot resets it at boot
+        if (old.frame, old.command, old.x, old.y, old.param1, old.param2) != (
+                new.frame, new.command, new.x, new.y, new.param1, new.param2):
+            return (f"item {old.seq} was {old.command_name} at {old.x}, {old.y}; now {new.command_name} at "
+                    f"{new.x}, {new.y}")
+    return None

@@ -16,13 +16,14 @@ import logging
 import math
 import time
 from collections import deque
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from drivers.ardupilot.monitor import AutopilotMonitor
 from drivers.ardupilot.rover import ekf_ready
-from drivers.interfaces import DriverTimeoutError, Fault, PoseSource
+from drivers.interfaces import DriverError, DriverTimeoutError, Fault, PoseSource
 from drivers.mavlink import MavlinkLink, MavMessage, result_name
 from service.tracking.types import Pose2D, PoseSample, Twist2D, wrap_angle_rad
 
@@ -106,6 +107,7 @@ class AutopilotPose(PoseSource):
         rate_check_period_s: float = 5.0,
         rate_measure_s: float = 2.0,
         min_stream_rate_hz: float | None = None,
+        after_reboot: Callable[[], Awaitable[list[str]]] | None = None,
         name: str = "autopilot",
     ) -> None:
         if not stream_rate_hz > 0.0:
@@ -143,7 +145,12 @@ class AutopilotPose(PoseSource):
             ("poses", "unpaired", "out_of_order", "duplicates", "non_finite", "reboots", "rate_requests"), 0)
         link.subscribe("LOCAL_POSITION_NED", self._on_local_position)
         link.subscribe("ATTITUDE", self._on_attitude)
+        self._after_reboot = after_reboot
+        self._reboot_check_pending = False
+        self._reboot_seen = asyncio.Event()
         link.add_service(f"{name}-streams", self._stream_service)
+        if after_reboot is not None:
+            link.add_service(f"{name}-after-reboot", self._after_reboot_service)
 
     # -- PoseSource
 
@@ -302,9 +309,11 @@ class AutopilotPose(PoseSource):
 
     def _on_reboot(self, why: str) -> None:
         self._counts["reboots"] += 1
-        self._reboot_fault = Fault(
-            f"autopilot rebooted ({why}); pose not trusted until a fresh pose and a ready EKF")
-        log.warning("%s: %s", self.name, self._reboot_fault.cause)
+        refused = self._reboot_fault if self._reboot_fault is not None and self._reboot_fault.permanent else None
+        self._reboot_fault = refused or Fault(
+            f"autopilot rebooted ({why}); pose not trusted until a fresh pose and a ready EKF"
+            + (", and mission and origin read again and compared" if self._after_reboot is not None else ""))
+        log.warning("%s: autopilot rebooted (%s)", self.name, why)
         self._reboot_monotonic_s = time.monotonic()
         self._ekf_seen_before_reboot = self._monitor.ekf_flags is not None
         self._last_time_boot_ms = dict.fromkeys(self._last_time_boot_ms)
@@ -313,6 +322,9 @@ class AutopilotPose(PoseSource):
         self._pending = None
         self._latest = None
         self._rerequest.set()
+        if self._after_reboot is not None and refused is None:
+            self._reboot_check_pending = True
+            self._reboot_seen.set()
 
     def _on_local_position(self, msg: MavMessage, t: float) -> None:
         values = (msg.x, msg.y, msg.vx, msg.vy)
@@ -367,7 +379,39 @@ class AutopilotPose(PoseSource):
             log.info("%s: pose trusted again after the autopilot reboot", self.name)
             self._reboot_fault = None
 
+    async def _after_reboot_service(self) -> None:
+        """After each reboot, once the EKF is ready again: compare mission and origin with the start's."""
+        assert self._after_reboot is not None
+        while True:
+            await self._reboot_seen.wait()
+            self._reboot_seen.clear()
+            await self._monitor.wait_for(self._ekf_ready_since_reboot)
+            while True:
+                try:
+                    changes = await self._after_reboot()
+                    break
+                except DriverError as exc:
+                    log.info("%s: after the reboot, cannot read mission/origin yet (%s); again in 1 s",
+                             self.name, exc)
+                    await asyncio.sleep(1.0)
+            if changes:
+                self._reboot_fault = Fault(
+                    "autopilot rebooted and " + "; ".join(changes) + ": not continuing in the old frame "
+                    "(mavlink.after_reboot: take_new takes a new origin)", permanent=True)
+                log.error("%s: %s", self.name, self._reboot_fault.cause)
+            else:
+                log.info("%s: after the reboot, mission and origin are those of the start", self.name)
+            self._reboot_check_pending = False
+
+    def _ekf_ready_since_reboot(self) -> bool:
+        ekf_t = self._monitor.ekf_monotonic_s
+        return (not self._ekf_seen_before_reboot
+                or (ekf_t is not None and self._reboot_monotonic_s is not None
+                    and ekf_t > self._reboot_monotonic_s and self._monitor.ekf_is_ready()))
+
     def _trusted_again(self) -> bool:
+        if self._reboot_check_pending or (self._reboot_fault is not None and self._reboot_fault.permanent):
+            return False
         if not self._ekf_seen_before_reboot:
             return True
         ekf_t = self._monitor.ekf_monotonic_s

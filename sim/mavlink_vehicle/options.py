@@ -90,6 +90,9 @@ class VehicleSimOptions:
     sched_loop_rate_hz: float = 50.0
     #: GUID_TIMEOUT: stop when no target came for this long.
     guided_timeout_s: float = 3.0
+    #: A rate above 0.8 x SCHED_LOOP_RATE: False refuses it (MAV_RESULT_DENIED and a STATUSTEXT);
+    #: True acks it and streams at the cap, as the ArduPilot Rover 4.6 SITL binary was measured to do.
+    accept_capped_rates: bool = False
     #: Rate of every stream until SET_MESSAGE_INTERVAL changes it (ArduPilot: 1 Hz).
     default_stream_rate_hz: float = 1.0
     plant: PlantParams = field(default_factory=PlantParams)

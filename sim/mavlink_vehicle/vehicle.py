@@ -618,7 +618,9 @@ class SimulatedRover:
         else:
             interval_ms = 1 if interval_us < 1000 else min(interval_us // 1000, 60000)
             loop_period_us = 1e6 / self.options.sched_loop_rate_hz
-            if interval_ms * 800 < loop_period_us:
+            if interval_ms * 800 < loop_period_us and self.options.accept_capped_rates:
+                interval_ms = math.ceil(loop_period_us / 800)  # acked, and sent at the cap
+            elif interval_ms * 800 < loop_period_us:
                 self.statustext(mavlink.MAV_SEVERITY_WARNING,
                                 f"Requested rate for message ID {msg_id} too fast. Increase SCHED_LOOP_RATE")
                 return int(mavlink.MAV_RESULT_DENIED)
