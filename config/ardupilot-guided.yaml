@@ -18,6 +18,9 @@ mavlink:
   stream_rate_hz: 20
   set_guided_and_arm: false   # wait for the pilot to switch to GUIDED and arm
   hold_on_stop: true
+  # On a shared network, sign (see the README, "MAVLink on a shared field network"):
+  # signing_key_file: /etc/neurotrack/mavlink.key   # chmod 600, owned by the daemon's user
+  # peer_address: 192.168.1.10:14550                # the vehicle's own address, if it is fixed
 failsafe:
   pose_stale_s: 0.5
   startup_timeout_s: 120
