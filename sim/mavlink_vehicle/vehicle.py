@@ -27,7 +27,7 @@ rules come from Rover's and GCS_MAVLink's sources):
   turns on the spot. Position and heading targets are not simulated (ignored).
   Without a new target for GUID_TIMEOUT (3 s) the rover stops and says
   "target not received last 3.0 secs, stopping". Disarmed, it does not move.
-- Missions both ways (item 0 is home, as in ArduPilot): download by
+- Missions both ways (item 0 is home, as in ArduPilot; :mod:`sim.mavlink_vehicle.missions`): download by
   MISSION_REQUEST_LIST / MISSION_REQUEST_INT (or MISSION_REQUEST), upload by
   MISSION_COUNT answered with MISSION_REQUEST, re-requested after 1 s, cancelled
   after 8 s of silence; GPS_GLOBAL_ORIGIN and HOME_POSITION on
@@ -46,7 +46,6 @@ import logging
 import math
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any, Self
 
@@ -56,6 +55,7 @@ from drivers.mavlink.signing import Signer, SigningKey
 from service.tracking.kinematics import wheel_speeds_from_twist
 from service.tracking.types import Pose2D, wrap_angle_rad
 from sim.mavlink_vehicle.endpoint import VehicleEndpoint
+from sim.mavlink_vehicle.missions import MissionServer, StoredItem
 from sim.mavlink_vehicle.options import (
     MODE_AUTO,
     MODE_GUIDED,
@@ -101,31 +101,7 @@ _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSO
             | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
 
 #: ArduPilot's flat-earth scaling (Location::offset): metres per 1e-7 degree of latitude.
-_UPLOAD_REREQUEST_S = 1.0
-_UPLOAD_TIMEOUT_S = 8.0
 _STATUSTEXT_LEN = 50
-
-
-@dataclass
-class _StoredItem:
-    frame: int
-    command: int
-    x: int
-    y: int
-    z: float
-    params: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
-    autocontinue: int = 1
-
-
-@dataclass
-class _Upload:
-    sysid: int
-    compid: int
-    count: int
-    next_seq: int = 0
-    items: list[_StoredItem] = field(default_factory=list)
-    last_request_s: float = 0.0
-    last_receive_s: float = 0.0
 
 
 class SimulatedRover:
@@ -160,13 +136,12 @@ class SimulatedRover:
         self._ready_announced = False
         self._target: tuple[float, float] | None = None
         self._target_s = 0.0
-        self._upload: _Upload | None = None
         self._drops: Counter[str] = Counter()
         self._pending_faults = sorted(options.faults, key=lambda f: f.at_s)
         self._fault_ends: list[tuple[float, str]] = []
-        self.mission: list[_StoredItem] = [_StoredItem(mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 0, 0)]
-        self.mission += [_StoredItem(mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_CMD_NAV_WAYPOINT,
-                                     w.lat_e7, w.lon_e7, w.alt_m) for w in options.mission]
+        self.missions = MissionServer(self._mav, self._send, self._now, lambda: self.home_e7, [
+            StoredItem(mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_CMD_NAV_WAYPOINT, w.lat_e7, w.lon_e7, w.alt_m)
+            for w in options.mission])
         #: What happened, for tests and logs.
         self.received: Counter[str] = Counter()
         self.sent: Counter[str] = Counter()
@@ -175,6 +150,15 @@ class SimulatedRover:
         self._statustext_id = 0
         self._intervals_s: dict[int, float | None] = {}
         self._next_due_s: dict[int, float] = {}
+
+    @property
+    def mission(self) -> list[StoredItem]:
+        """The stored mission, item 0 (home) first."""
+        return self.missions.mission
+
+    @mission.setter
+    def mission(self, items: list[StoredItem]) -> None:
+        self.missions.mission = items
 
     # -- Lifecycle
 
@@ -273,7 +257,7 @@ class SimulatedRover:
         self.mode = self.options.initial_mode
         self.armed = False
         self._target = None
-        self._upload = None
+        self.missions.reset()
         self.origin_e7 = None
         self.home_e7 = None
         self._ready_announced = False
@@ -365,8 +349,7 @@ class SimulatedRover:
                                                        params.track_width_m))
         if dt_s > 0.0:
             self.plant.step(dt_s)
-        if self._upload is not None:
-            self._upload_tick(now)
+        self.missions.maybe_tick(now)
 
     def _become_ready(self) -> None:
         self._ready_announced = True
@@ -523,13 +506,7 @@ class SimulatedRover:
             "COMMAND_INT": self._on_command_int,
             "SET_POSITION_TARGET_LOCAL_NED": self._on_position_target,
             "SET_GPS_GLOBAL_ORIGIN": self._on_set_origin,
-            "MISSION_REQUEST_LIST": self._on_mission_request_list,
-            "MISSION_REQUEST_INT": self._on_mission_request,
-            "MISSION_REQUEST": self._on_mission_request,
-            "MISSION_COUNT": self._on_mission_count,
-            "MISSION_ITEM_INT": self._on_mission_item,
-            "MISSION_ITEM": self._on_mission_item,
-            "MISSION_CLEAR_ALL": self._on_mission_clear_all,
+            **self.missions.handlers(),
         }.get(msg_type)
         if handler is not None:
             handler(msg)
@@ -703,116 +680,4 @@ class SimulatedRover:
     def _set_target(self, v_mps: float, w_radps: float) -> None:
         self._target = (v_mps, w_radps)
         self._target_s = self._now()
-
-    # -- Missions
-
-    def _mission_ack(self, msg: Any, result: int, mission_type: int = 0) -> None:
-        self._send(self._mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(), result, mission_type))
-
-    def _item_for_download(self, seq: int) -> _StoredItem:
-        if seq == 0:
-            lat_e7, lon_e7, alt_mm = self.home_e7 or (0, 0, 0)
-            return _StoredItem(mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_NAV_WAYPOINT, lat_e7, lon_e7,
-                               alt_mm / 1000.0)
-        return self.mission[seq]
-
-    def _on_mission_request_list(self, msg: Any) -> None:
-        mission_type = int(getattr(msg, "mission_type", 0))
-        if self._upload is not None:
-            self._mission_ack(msg, mavlink.MAV_MISSION_DENIED, mission_type)
-            return
-        count = len(self.mission) if mission_type == mavlink.MAV_MISSION_TYPE_MISSION else 0
-        self._send(self._mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), count,
-                                                  mission_type))
-
-    def _on_mission_request(self, msg: Any) -> None:
-        mission_type = int(getattr(msg, "mission_type", 0))
-        if self._upload is not None:
-            self._mission_ack(msg, mavlink.MAV_MISSION_DENIED, mission_type)
-            return
-        seq = int(msg.seq)
-        if mission_type != mavlink.MAV_MISSION_TYPE_MISSION or seq >= len(self.mission):
-            self._mission_ack(msg, mavlink.MAV_MISSION_INVALID_SEQUENCE, mission_type)
-            return
-        item = self._item_for_download(seq)
-        sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
-        if msg.get_type() == "MISSION_REQUEST_INT":
-            self._send(self._mav.mission_item_int_encode(sysid, compid, seq, item.frame, item.command, 0,
-                                                         item.autocontinue, *item.params, item.x, item.y,
-                                                         item.z, mission_type))
-        else:
-            self._send(self._mav.mission_item_encode(sysid, compid, seq, item.frame, item.command, 0,
-                                                     item.autocontinue, *item.params, item.x * 1e-7,
-                                                     item.y * 1e-7, item.z, mission_type))
-
-    def _on_mission_count(self, msg: Any) -> None:
-        mission_type = int(getattr(msg, "mission_type", 0))
-        if mission_type != mavlink.MAV_MISSION_TYPE_MISSION:
-            self._mission_ack(msg, mavlink.MAV_MISSION_UNSUPPORTED, mission_type)
-            return
-        sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
-        if self._upload is not None and (self._upload.sysid, self._upload.compid) != (sysid, compid):
-            self._mission_ack(msg, mavlink.MAV_MISSION_DENIED)
-            return
-        count = int(msg.count)
-        if count == 0:
-            self._upload = None
-            self.mission = self.mission[:1]
-            self._mission_ack(msg, mavlink.MAV_MISSION_ACCEPTED)
-            return
-        now = self._now()
-        self._upload = _Upload(sysid, compid, count, last_request_s=now, last_receive_s=now)
-        self._request_next_item()
-
-    def _request_next_item(self) -> None:
-        upload = self._upload
-        assert upload is not None
-        upload.last_request_s = self._now()
-        self._send(self._mav.mission_request_encode(upload.sysid, upload.compid, upload.next_seq, 0))
-
-    def _upload_tick(self, now: float) -> None:
-        upload = self._upload
-        assert upload is not None
-        if now - upload.last_receive_s > _UPLOAD_TIMEOUT_S:
-            self._upload = None
-            self._send(self._mav.mission_ack_encode(upload.sysid, upload.compid,
-                                                    mavlink.MAV_MISSION_OPERATION_CANCELLED, 0))
-            return
-        if now - upload.last_request_s > _UPLOAD_REREQUEST_S:
-            self._request_next_item()
-
-    def _on_mission_item(self, msg: Any) -> None:
-        upload = self._upload
-        if upload is None or int(getattr(msg, "mission_type", 0)) != mavlink.MAV_MISSION_TYPE_MISSION:
-            return
-        if int(msg.seq) != upload.next_seq:
-            self._mission_ack(msg, mavlink.MAV_MISSION_INVALID_SEQUENCE)
-            return
-        if (msg.get_srcSystem(), msg.get_srcComponent()) != (upload.sysid, upload.compid):
-            self._mission_ack(msg, mavlink.MAV_MISSION_DENIED)
-            return
-        if msg.get_type() == "MISSION_ITEM_INT":
-            x, y = int(msg.x), int(msg.y)
-        else:
-            x, y = round(msg.x * 1e7), round(msg.y * 1e7)
-        upload.items.append(_StoredItem(int(msg.frame), int(msg.command), x, y, float(msg.z),
-                                        (msg.param1, msg.param2, msg.param3, msg.param4),
-                                        int(msg.autocontinue)))
-        upload.next_seq += 1
-        upload.last_receive_s = self._now()
-        if upload.next_seq < upload.count:
-            self._request_next_item()
-            return
-        # Item 0 is home: ArduPilot keeps its own and ignores the uploaded one.
-        self.mission = self.mission[:1] + upload.items[1:]
-        self._upload = None
-        self._mission_ack(msg, mavlink.MAV_MISSION_ACCEPTED)
-        log.info("simulated rover: mission of %d items received", len(self.mission))
-
-    def _on_mission_clear_all(self, msg: Any) -> None:
-        if self._upload is not None:
-            self._mission_ack(msg, mavlink.MAV_MISSION_ERROR)
-            return
-        self.mission = self.mission[:1]
-        self._mission_ack(msg, mavlink.MAV_MISSION_ACCEPTED)
 
