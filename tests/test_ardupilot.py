@@ -609,7 +609,7 @@ def test_polyline_skips_home_and_non_waypoints_with_a_log_line(caplog: pytest.Lo
 
 # --- After a reboot: mission and origin read again and compared ------------------------------
 
-@pytest.mark.parametrize("change", ["nothing", "origin", "mission"])
+@pytest.mark.parametrize("change", ["nothing", "origin", "mission", "origin, take_new"])
 def test_after_a_reboot_mission_and_origin_are_compared_and_a_change_is_refused(change: str) -> None:
     from drivers.ardupilot.mission import StartFrame
     from sim.mavlink_vehicle import MissionWaypoint, offset_location_e7
@@ -618,20 +618,22 @@ def test_after_a_reboot_mission_and_origin_are_compared_and_a_change_is_refused(
         lat_e7, lon_e7 = VehicleSimOptions().origin_e7
         mission = (MissionWaypoint(*offset_location_e7(lat_e7, lon_e7, 5.0, 0.0)),)
         async with vehicle_and_link(mission=mission) as (rover, link):
-            frame = StartFrame(link, timeout_s=0.5, retries=4)
+            frame = StartFrame(link, timeout_s=0.5, retries=4, take_new=change.endswith("take_new"))
             pose = AutopilotPose(link, stream_rate_hz=10.0, after_reboot=frame.changes, rate_measure_s=0.5,
                                  min_stream_rate_hz=1.0)
             await eventually(lambda: pose.latest() is not None and pose.fault() is None, "a trusted pose")
             frame.remember(await read_origin(link), await download_mission(link))
-            if change == "origin":
+            if change.startswith("origin"):
                 rover.plant.pose = Pose2D(3.0, 4.0, 0.0)  # the new EKF origin will be here, 5 m away
             elif change == "mission":
                 rover.mission[1].x += 1000  # about 11 m north
             rover.reboot(startup_delay_s=0.3)
             await eventually(lambda: pose.counters()["reboots"] == 1, "the reboot to be seen")
-            if change == "nothing":
+            if change in ("nothing", "origin, take_new"):
                 await eventually(lambda: pose.fault() is None and pose.latest() is not None,
                                  "the pose trusted again", timeout_s=GUARD_S)
+                if change == "origin, take_new":
+                    assert frame.origin is not None and frame.origin == await read_origin(link)  # the new one
                 return
             await eventually(lambda: pose.fault() is not None and pose.fault().permanent,  # type: ignore[union-attr]
                              "the refusal")
