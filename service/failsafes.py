@@ -41,6 +41,8 @@ class FailsafeMonitor:
             # Both are named when both are up (an autopilot reboot is also a mode change).
             causes = [f"{self.pose_source.name}: {pose_fault.cause}" if pose_fault else "",
                       f"{self.actuator.name}: {actuator_fault.cause}" if actuator_fault else ""]
+            if pose_fault is not None and actuator_fault is not None and pose_fault.cause == actuator_fault.cause:
+                causes = [f"{self.pose_source.name} and {self.actuator.name}: {pose_fault.cause}"]  # one link
             takeover = actuator_fault is not None and actuator_fault.takeover
             return Ending("; ".join(c for c in causes if c), "takeover" if takeover else "failsafe")
         if sample is None:

@@ -90,6 +90,7 @@ def test_vehicle_link_loss_is_a_failsafe_named_as_a_lost_link() -> None:
     # The cause is the link, with its endpoint and how long it has been down, not "pose stale".
     assert summary.failsafes and "MAVLink link lost: tcp:127.0.0.1:" in summary.failsafes[0], summary.failsafes
     assert "down for" in summary.failsafes[0] and "stale" not in summary.failsafes[0]
+    assert summary.failsafes[0].count("MAVLink link lost") == 1  # both roles share the link: named once
 
 
 def test_a_silent_udp_link_is_named_as_a_lost_link_too() -> None:

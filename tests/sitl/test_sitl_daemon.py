@@ -91,4 +91,4 @@ def test_the_real_autopilot_going_away_is_named_as_a_lost_link(sitl: Sitl) -> No
     summary = run(main())
     assert summary.exit_code == 1
     assert summary.failsafes and summary.failsafes[0].startswith(
-        f"autopilot: MAVLink link lost: {sitl.daemon_endpoint} down for"), summary.failsafes
+        f"autopilot and ardupilot_guided: MAVLink link lost: {sitl.daemon_endpoint} down for"), summary.failsafes
