@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from drivers.interfaces import DriverInitError
+from drivers.interfaces import DriverInitError, DriverOperationError, DriverTimeoutError
 from drivers.mavlink import MavlinkLink
 from drivers.mavlink.signing import (
     NEW_STREAM_WINDOW,
@@ -163,3 +163,52 @@ def test_a_signed_link_never_logs_nor_taps_the_key(caplog: pytest.LogCaptureFixt
     assert secret.hex() not in text and str(list(secret)) not in text and repr(secret) not in text
     setups = [record for topic, record in records if record["msg_type"] == "SETUP_SIGNING"]
     assert setups and setups[0]["fields"]["secret_key"] == "<not recorded>"
+
+
+# --- Setting the key up on the vehicle (the simulated one here; the real one in tests/sitl) -----
+
+def free_tcp_port() -> int:
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def test_setup_signing_stores_the_key_proves_it_and_turns_it_off_again() -> None:
+    from drivers.ardupilot.signing_setup import disable_signing, setup_signing
+
+    key, other = SigningKey(secrets.token_bytes(32)), SigningKey(secrets.token_bytes(32))
+    port = free_tcp_port()
+    endpoint = f"tcp:127.0.0.1:{port}"
+
+    async def main() -> None:
+        async with SimulatedRover(VehicleSimOptions(endpoint=f"tcpin:127.0.0.1:{port}", startup_delay_s=0.1)) as rover:
+            said = await setup_signing(endpoint, key, timeout_s=3.0)
+            assert key.fingerprint in said
+            assert rover.received["SETUP_SIGNING"] >= 1
+            # Signing now: with a wrong current key nothing is accepted either way, and it says why.
+            with pytest.raises(DriverTimeoutError, match="signed with another key"):
+                await setup_signing(endpoint, other, current_key=SigningKey(secrets.token_bytes(32)),
+                                    timeout_s=1.0)
+            assert rover.refused["bad_signature"] >= 1  # what the wrong key sent was dropped
+            # Changing the key takes the current one.
+            await setup_signing(endpoint, other, current_key=key, timeout_s=3.0)
+            # Armed: refused before anything is sent.
+            rover.armed = True
+            with pytest.raises(DriverOperationError, match="armed"):
+                await setup_signing(endpoint, key, current_key=other, timeout_s=3.0)
+            rover.armed = False
+            assert "no longer signs" in await disable_signing(endpoint, other, timeout_s=3.0)
+            link = MavlinkLink(endpoint, 255, 190, 1, 1, signing_key=key)
+            heard = asyncio.Event()
+            link.subscribe("HEARTBEAT", lambda msg, t: heard.set())
+            async with link:
+                task = asyncio.create_task(link.run())
+                with pytest.raises(TimeoutError):
+                    await asyncio.wait_for(heard.wait(), 1.5)
+                assert link.counters()["rx_unsigned"] > 0  # it sends unsigned again
+                await link.close()
+                await task
+
+    asyncio.run(asyncio.wait_for(main(), 60.0))

@@ -27,6 +27,9 @@ rules come from Rover's and GCS_MAVLink's sources):
   turns on the spot. Position and heading targets are not simulated (ignored).
   Without a new target for GUID_TIMEOUT (3 s) the rover stops and says
   "target not received last 3.0 secs, stopping". Disarmed, it does not move.
+- MAVLink 2 signing as ArduPilot does it on serial1 and up: SETUP_SIGNING (refused when armed,
+  a zero key turns it off) or ``signing_key`` in the options; then every frame out is signed and
+  unsigned, wrongly signed or replayed frames are dropped without an answer (``refused``).
 - Missions both ways (item 0 is home, as in ArduPilot; :mod:`sim.mavlink_vehicle.missions`): download by
   MISSION_REQUEST_LIST / MISSION_REQUEST_INT (or MISSION_REQUEST), upload by
   MISSION_COUNT answered with MISSION_REQUEST, re-requested after 1 s, cancelled
@@ -506,6 +509,7 @@ class SimulatedRover:
             "COMMAND_INT": self._on_command_int,
             "SET_POSITION_TARGET_LOCAL_NED": self._on_position_target,
             "SET_GPS_GLOBAL_ORIGIN": self._on_set_origin,
+            "SETUP_SIGNING": self._on_setup_signing,
             **self.missions.handlers(),
         }.get(msg_type)
         if handler is not None:
@@ -640,6 +644,24 @@ class SimulatedRover:
             return  # an EKF origin, once set, stays until reboot
         self.statustext(mavlink.MAV_SEVERITY_INFO, "EKF3 IMU0 origin set")
         self.set_origin(int(msg.latitude), int(msg.longitude), int(msg.altitude))
+
+    def _on_setup_signing(self, msg: Any) -> None:
+        """Store a key (ArduPilot: only while disarmed, no ack); a zero key with timestamp 0 turns signing off."""
+        if int(getattr(msg, "target_system", 0)) != self.options.system_id:
+            return
+        if self.armed:
+            self.statustext(mavlink.MAV_SEVERITY_ERROR, "ERROR: Won't setup signing when armed")
+            return
+        secret = bytes(msg.secret_key)
+        if not any(secret) and int(msg.initial_timestamp) == 0:
+            self._signer = None
+            self._mav.signing.secret_key = None
+            self._mav.signing.sign_outgoing = False
+            log.info("simulated rover: signing turned off")
+            return
+        self._signer = Signer(SigningKey(secret), self._mav, self.options.signing_link_id)
+        self._mav.signing.timestamp = max(self._mav.signing.timestamp, int(msg.initial_timestamp))
+        log.info("simulated rover: signing key stored (%s)", self._signer.key)
 
     # -- Guided targets
 
