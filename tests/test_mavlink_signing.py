@@ -189,8 +189,9 @@ def test_setup_signing_stores_the_key_proves_it_and_turns_it_off_again() -> None
             assert rover.received["SETUP_SIGNING"] >= 1
             # Signing now: with a wrong current key nothing is accepted either way, and it says why.
             with pytest.raises(DriverTimeoutError, match="signed with another key"):
+                # Long enough for its 1 Hz streams to bring frames to tell by, on a loaded machine.
                 await setup_signing(endpoint, other, current_key=SigningKey(secrets.token_bytes(32)),
-                                    timeout_s=1.0)
+                                    timeout_s=3.0)
             assert rover.refused["bad_signature"] >= 1  # what the wrong key sent was dropped
             # Changing the key takes the current one.
             await setup_signing(endpoint, other, current_key=key, timeout_s=3.0)
@@ -206,7 +207,7 @@ def test_setup_signing_stores_the_key_proves_it_and_turns_it_off_again() -> None
             async with link:
                 task = asyncio.create_task(link.run())
                 with pytest.raises(TimeoutError):
-                    await asyncio.wait_for(heard.wait(), 1.5)
+                    await asyncio.wait_for(heard.wait(), 3.0)
                 assert link.counters()["rx_unsigned"] > 0  # it sends unsigned again
                 await link.close()
                 await task
