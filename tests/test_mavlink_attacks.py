@@ -325,7 +325,7 @@ def test_a_new_address_is_taken_only_when_signed_and_the_old_one_is_silent(signe
 
     async def main() -> None:
         link = MavlinkLink("udpin:127.0.0.1:0", 1, 191, 1, 1, heartbeat_period_s=0.05,
-                           signing_key=SigningKey(secret) if signed else None, rebind_after_silence_s=0.5)
+                           signing_key=SigningKey(secret) if signed else None, rebind_after_silence_s=2.0)
         async with link:
             task = asyncio.create_task(link.run())
             address = link.local_address()
@@ -347,7 +347,7 @@ def test_a_new_address_is_taken_only_when_signed_and_the_old_one_is_silent(signe
                         await asyncio.sleep(0.1)
                         assert link.peer_address == first
                         # The old address falls silent; volume without the key still moves nothing.
-                        await asyncio.sleep(0.6)
+                        await asyncio.sleep(2.2)
                         for _ in range(100):
                             unsigned_new.send(unsigned_new.heartbeat(MODE_HOLD))
                         await asyncio.sleep(0.1)
