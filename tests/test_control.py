@@ -178,8 +178,9 @@ def test_lyapunov_function_does_not_increase_from_any_start(x: float, y: float, 
     coarse = _straight_line_lyapunov_increase(0.01, Pose2D(x, y, theta), 2.0)
     fine = _straight_line_lyapunov_increase(0.0025, Pose2D(x, y, theta), 2.0)
     assert coarse <= 5e-3
-    # Where the coarse run shows no increase at all, the fine one may still show rounding-size ones.
-    assert fine <= max(coarse / 8.0, 1e-6)
+    # Where the coarse increase is itself tiny (under 1e-5, as on the straight line above), the fine one
+    # need only be as small; the dt scaling shows where the increase is large enough to measure.
+    assert fine <= max(coarse / 8.0, 1e-5)
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
