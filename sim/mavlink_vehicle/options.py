@@ -90,6 +90,9 @@ class VehicleSimOptions:
     sched_loop_rate_hz: float = 50.0
     #: GUID_TIMEOUT: stop when no target came for this long.
     guided_timeout_s: float = 3.0
+    #: A rate above 0.8 x SCHED_LOOP_RATE: False refuses it (MAV_RESULT_DENIED and a STATUSTEXT);
+    #: True acks it and streams at the cap, as the ArduPilot Rover 4.6 SITL binary was measured to do.
+    accept_capped_rates: bool = False
     #: Rate of every stream until SET_MESSAGE_INTERVAL changes it (ArduPilot: 1 Hz).
     default_stream_rate_hz: float = 1.0
     plant: PlantParams = field(default_factory=PlantParams)
@@ -103,6 +106,11 @@ class VehicleSimOptions:
     mission: tuple[MissionWaypoint, ...] = ()
     faults: tuple[FaultSpec, ...] = ()
     initial_mode: int = MODE_MANUAL
+    #: A 32-byte MAVLink 2 signing key, as if stored by SETUP_SIGNING: then every frame it sends is
+    #: signed (link id ``signing_link_id``) and unsigned, wrongly signed or replayed frames are dropped
+    #: without an answer and counted in ``SimulatedRover.refused``, as ArduPilot does on serial1 and up.
+    signing_key: bytes | None = field(default=None, repr=False)
+    signing_link_id: int = 1
 
     def __post_init__(self) -> None:
         checks = (("startup_delay_s", self.startup_delay_s >= 0.0),

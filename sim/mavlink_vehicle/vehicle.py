@@ -27,7 +27,10 @@ rules come from Rover's and GCS_MAVLink's sources):
   turns on the spot. Position and heading targets are not simulated (ignored).
   Without a new target for GUID_TIMEOUT (3 s) the rover stops and says
   "target not received last 3.0 secs, stopping". Disarmed, it does not move.
-- Missions both ways (item 0 is home, as in ArduPilot): download by
+- MAVLink 2 signing as ArduPilot does it on serial1 and up: SETUP_SIGNING (refused when armed,
+  a zero key turns it off) or ``signing_key`` in the options; then every frame out is signed and
+  unsigned, wrongly signed or replayed frames are dropped without an answer (``refused``).
+- Missions both ways (item 0 is home, as in ArduPilot; :mod:`sim.mavlink_vehicle.missions`): download by
   MISSION_REQUEST_LIST / MISSION_REQUEST_INT (or MISSION_REQUEST), upload by
   MISSION_COUNT answered with MISSION_REQUEST, re-requested after 1 s, cancelled
   after 8 s of silence; GPS_GLOBAL_ORIGIN and HOME_POSITION on
@@ -46,15 +49,16 @@ import logging
 import math
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any, Self
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from drivers.mavlink.signing import Signer, SigningKey
 from service.tracking.kinematics import wheel_speeds_from_twist
 from service.tracking.types import Pose2D, wrap_angle_rad
 from sim.mavlink_vehicle.endpoint import VehicleEndpoint
+from sim.mavlink_vehicle.missions import MissionServer, StoredItem
 from sim.mavlink_vehicle.options import (
     MODE_AUTO,
     MODE_GUIDED,
@@ -100,31 +104,7 @@ _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSO
             | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
 
 #: ArduPilot's flat-earth scaling (Location::offset): metres per 1e-7 degree of latitude.
-_UPLOAD_REREQUEST_S = 1.0
-_UPLOAD_TIMEOUT_S = 8.0
 _STATUSTEXT_LEN = 50
-
-
-@dataclass
-class _StoredItem:
-    frame: int
-    command: int
-    x: int
-    y: int
-    z: float
-    params: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
-    autocontinue: int = 1
-
-
-@dataclass
-class _Upload:
-    sysid: int
-    compid: int
-    count: int
-    next_seq: int = 0
-    items: list[_StoredItem] = field(default_factory=list)
-    last_request_s: float = 0.0
-    last_receive_s: float = 0.0
 
 
 class SimulatedRover:
@@ -135,7 +115,14 @@ class SimulatedRover:
         self.options = options
         self.plant = DiffDrivePlant(options.plant, options.initial_pose)
         self._mav = mavlink.MAVLink(None, srcSystem=options.system_id, srcComponent=options.component_id)
-        self._endpoint = VehicleEndpoint(options.endpoint, self._mav, self._on_message)
+        # The decoder has no key: signatures are checked by the Signer (as the daemon does).
+        self._decoder = mavlink.MAVLink(None)
+        self._decoder.robust_parsing = True
+        self._signer = (Signer(SigningKey(options.signing_key), self._mav, options.signing_link_id)
+                        if options.signing_key is not None else None)
+        #: Frames dropped for their signature, by reason (unsigned, bad_signature, replayed, ...).
+        self.refused: Counter[str] = Counter()
+        self._endpoint = VehicleEndpoint(options.endpoint, self._decoder, self._on_message)
         self._task: asyncio.Task[None] | None = None
         self._start_s = 0.0
         self._boot_s = 0.0
@@ -152,13 +139,12 @@ class SimulatedRover:
         self._ready_announced = False
         self._target: tuple[float, float] | None = None
         self._target_s = 0.0
-        self._upload: _Upload | None = None
         self._drops: Counter[str] = Counter()
         self._pending_faults = sorted(options.faults, key=lambda f: f.at_s)
         self._fault_ends: list[tuple[float, str]] = []
-        self.mission: list[_StoredItem] = [_StoredItem(mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 0, 0)]
-        self.mission += [_StoredItem(mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_CMD_NAV_WAYPOINT,
-                                     w.lat_e7, w.lon_e7, w.alt_m) for w in options.mission]
+        self.missions = MissionServer(self._mav, self._send, self._now, lambda: self.home_e7, [
+            StoredItem(mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_CMD_NAV_WAYPOINT, w.lat_e7, w.lon_e7, w.alt_m)
+            for w in options.mission])
         #: What happened, for tests and logs.
         self.received: Counter[str] = Counter()
         self.sent: Counter[str] = Counter()
@@ -167,6 +153,15 @@ class SimulatedRover:
         self._statustext_id = 0
         self._intervals_s: dict[int, float | None] = {}
         self._next_due_s: dict[int, float] = {}
+
+    @property
+    def mission(self) -> list[StoredItem]:
+        """The stored mission, item 0 (home) first."""
+        return self.missions.mission
+
+    @mission.setter
+    def mission(self, items: list[StoredItem]) -> None:
+        self.missions.mission = items
 
     # -- Lifecycle
 
@@ -265,7 +260,7 @@ class SimulatedRover:
         self.mode = self.options.initial_mode
         self.armed = False
         self._target = None
-        self._upload = None
+        self.missions.reset()
         self.origin_e7 = None
         self.home_e7 = None
         self._ready_announced = False
@@ -357,8 +352,7 @@ class SimulatedRover:
                                                        params.track_width_m))
         if dt_s > 0.0:
             self.plant.step(dt_s)
-        if self._upload is not None:
-            self._upload_tick(now)
+        self.missions.maybe_tick(now)
 
     def _become_ready(self) -> None:
         self._ready_announced = True
@@ -386,6 +380,8 @@ class SimulatedRover:
     def _send(self, msg: Any) -> None:
         if self.link_lost:
             return
+        if self._signer is not None:
+            self._signer.before_send()
         data = msg.pack(self._mav)
         self._mav.seq = (self._mav.seq + 1) % 256
         self.sent[msg.get_type()] += 1
@@ -479,6 +475,11 @@ class SimulatedRover:
     # -- Receiving
 
     def _on_message(self, msg: Any, peer: Any) -> None:
+        if self._signer is not None:
+            rejection = self._signer.check(msg.get_msgbuf())
+            if rejection is not None:
+                self.refused[rejection] += 1
+                return
         try:
             self._handle(msg)
         except Exception:  # the simulator must not die of a message it does not like
@@ -508,13 +509,8 @@ class SimulatedRover:
             "COMMAND_INT": self._on_command_int,
             "SET_POSITION_TARGET_LOCAL_NED": self._on_position_target,
             "SET_GPS_GLOBAL_ORIGIN": self._on_set_origin,
-            "MISSION_REQUEST_LIST": self._on_mission_request_list,
-            "MISSION_REQUEST_INT": self._on_mission_request,
-            "MISSION_REQUEST": self._on_mission_request,
-            "MISSION_COUNT": self._on_mission_count,
-            "MISSION_ITEM_INT": self._on_mission_item,
-            "MISSION_ITEM": self._on_mission_item,
-            "MISSION_CLEAR_ALL": self._on_mission_clear_all,
+            "SETUP_SIGNING": self._on_setup_signing,
+            **self.missions.handlers(),
         }.get(msg_type)
         if handler is not None:
             handler(msg)
@@ -603,7 +599,9 @@ class SimulatedRover:
         else:
             interval_ms = 1 if interval_us < 1000 else min(interval_us // 1000, 60000)
             loop_period_us = 1e6 / self.options.sched_loop_rate_hz
-            if interval_ms * 800 < loop_period_us:
+            if interval_ms * 800 < loop_period_us and self.options.accept_capped_rates:
+                interval_ms = math.ceil(loop_period_us / 800)  # acked, and sent at the cap
+            elif interval_ms * 800 < loop_period_us:
                 self.statustext(mavlink.MAV_SEVERITY_WARNING,
                                 f"Requested rate for message ID {msg_id} too fast. Increase SCHED_LOOP_RATE")
                 return int(mavlink.MAV_RESULT_DENIED)
@@ -647,6 +645,24 @@ class SimulatedRover:
         self.statustext(mavlink.MAV_SEVERITY_INFO, "EKF3 IMU0 origin set")
         self.set_origin(int(msg.latitude), int(msg.longitude), int(msg.altitude))
 
+    def _on_setup_signing(self, msg: Any) -> None:
+        """Store a key (ArduPilot: only while disarmed, no ack); a zero key with timestamp 0 turns signing off."""
+        if int(getattr(msg, "target_system", 0)) != self.options.system_id:
+            return
+        if self.armed:
+            self.statustext(mavlink.MAV_SEVERITY_ERROR, "ERROR: Won't setup signing when armed")
+            return
+        secret = bytes(msg.secret_key)
+        if not any(secret) and int(msg.initial_timestamp) == 0:
+            self._signer = None
+            self._mav.signing.secret_key = None
+            self._mav.signing.sign_outgoing = False
+            log.info("simulated rover: signing turned off")
+            return
+        self._signer = Signer(SigningKey(secret), self._mav, self.options.signing_link_id)
+        self._mav.signing.timestamp = max(self._mav.signing.timestamp, int(msg.initial_timestamp))
+        log.info("simulated rover: signing key stored (%s)", self._signer.key)
+
     # -- Guided targets
 
     def _on_position_target(self, msg: Any) -> None:
@@ -686,116 +702,4 @@ class SimulatedRover:
     def _set_target(self, v_mps: float, w_radps: float) -> None:
         self._target = (v_mps, w_radps)
         self._target_s = self._now()
-
-    # -- Missions
-
-    def _mission_ack(self, msg: Any, result: int, mission_type: int = 0) -> None:
-        self._send(self._mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(), result, mission_type))
-
-    def _item_for_download(self, seq: int) -> _StoredItem:
-        if seq == 0:
-            lat_e7, lon_e7, alt_mm = self.home_e7 or (0, 0, 0)
-            return _StoredItem(mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_NAV_WAYPOINT, lat_e7, lon_e7,
-                               alt_mm / 1000.0)
-        return self.mission[seq]
-
-    def _on_mission_request_list(self, msg: Any) -> None:
-        mission_type = int(getattr(msg, "mission_type", 0))
-        if self._upload is not None:
-            self._mission_ack(msg, mavlink.MAV_MISSION_DENIED, mission_type)
-            return
-        count = len(self.mission) if mission_type == mavlink.MAV_MISSION_TYPE_MISSION else 0
-        self._send(self._mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), count,
-                                                  mission_type))
-
-    def _on_mission_request(self, msg: Any) -> None:
-        mission_type = int(getattr(msg, "mission_type", 0))
-        if self._upload is not None:
-            self._mission_ack(msg, mavlink.MAV_MISSION_DENIED, mission_type)
-            return
-        seq = int(msg.seq)
-        if mission_type != mavlink.MAV_MISSION_TYPE_MISSION or seq >= len(self.mission):
-            self._mission_ack(msg, mavlink.MAV_MISSION_INVALID_SEQUENCE, mission_type)
-            return
-        item = self._item_for_download(seq)
-        sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
-        if msg.get_type() == "MISSION_REQUEST_INT":
-            self._send(self._mav.mission_item_int_encode(sysid, compid, seq, item.frame, item.command, 0,
-                                                         item.autocontinue, *item.params, item.x, item.y,
-                                                         item.z, mission_type))
-        else:
-            self._send(self._mav.mission_item_encode(sysid, compid, seq, item.frame, item.command, 0,
-                                                     item.autocontinue, *item.params, item.x * 1e-7,
-                                                     item.y * 1e-7, item.z, mission_type))
-
-    def _on_mission_count(self, msg: Any) -> None:
-        mission_type = int(getattr(msg, "mission_type", 0))
-        if mission_type != mavlink.MAV_MISSION_TYPE_MISSION:
-            self._mission_ack(msg, mavlink.MAV_MISSION_UNSUPPORTED, mission_type)
-            return
-        sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
-        if self._upload is not None and (self._upload.sysid, self._upload.compid) != (sysid, compid):
-            self._mission_ack(msg, mavlink.MAV_MISSION_DENIED)
-            return
-        count = int(msg.count)
-        if count == 0:
-            self._upload = None
-            self.mission = self.mission[:1]
-            self._mission_ack(msg, mavlink.MAV_MISSION_ACCEPTED)
-            return
-        now = self._now()
-        self._upload = _Upload(sysid, compid, count, last_request_s=now, last_receive_s=now)
-        self._request_next_item()
-
-    def _request_next_item(self) -> None:
-        upload = self._upload
-        assert upload is not None
-        upload.last_request_s = self._now()
-        self._send(self._mav.mission_request_encode(upload.sysid, upload.compid, upload.next_seq, 0))
-
-    def _upload_tick(self, now: float) -> None:
-        upload = self._upload
-        assert upload is not None
-        if now - upload.last_receive_s > _UPLOAD_TIMEOUT_S:
-            self._upload = None
-            self._send(self._mav.mission_ack_encode(upload.sysid, upload.compid,
-                                                    mavlink.MAV_MISSION_OPERATION_CANCELLED, 0))
-            return
-        if now - upload.last_request_s > _UPLOAD_REREQUEST_S:
-            self._request_next_item()
-
-    def _on_mission_item(self, msg: Any) -> None:
-        upload = self._upload
-        if upload is None or int(getattr(msg, "mission_type", 0)) != mavlink.MAV_MISSION_TYPE_MISSION:
-            return
-        if int(msg.seq) != upload.next_seq:
-            self._mission_ack(msg, mavlink.MAV_MISSION_INVALID_SEQUENCE)
-            return
-        if (msg.get_srcSystem(), msg.get_srcComponent()) != (upload.sysid, upload.compid):
-            self._mission_ack(msg, mavlink.MAV_MISSION_DENIED)
-            return
-        if msg.get_type() == "MISSION_ITEM_INT":
-            x, y = int(msg.x), int(msg.y)
-        else:
-            x, y = round(msg.x * 1e7), round(msg.y * 1e7)
-        upload.items.append(_StoredItem(int(msg.frame), int(msg.command), x, y, float(msg.z),
-                                        (msg.param1, msg.param2, msg.param3, msg.param4),
-                                        int(msg.autocontinue)))
-        upload.next_seq += 1
-        upload.last_receive_s = self._now()
-        if upload.next_seq < upload.count:
-            self._request_next_item()
-            return
-        # Item 0 is home: ArduPilot keeps its own and ignores the uploaded one.
-        self.mission = self.mission[:1] + upload.items[1:]
-        self._upload = None
-        self._mission_ack(msg, mavlink.MAV_MISSION_ACCEPTED)
-        log.info("simulated rover: mission of %d items received", len(self.mission))
-
-    def _on_mission_clear_all(self, msg: Any) -> None:
-        if self._upload is not None:
-            self._mission_ack(msg, mavlink.MAV_MISSION_ERROR)
-            return
-        self.mission = self.mission[:1]
-        self._mission_ack(msg, mavlink.MAV_MISSION_ACCEPTED)
 
