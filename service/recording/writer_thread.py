@@ -1,0 +1,293 @@
+"""The recorder's writer thread: the queue the callers fill, batching, flush/fsync, rotation, failure.
+
+The callers' side only puts items on a bounded queue (:meth:`WriterThread.put`
+never blocks and never raises: a full queue drops the item and counts it). The
+thread takes items in batches, turns them into JSON, feeds the ``mcap`` writer
+(which compresses chunks) and owns the open file.
+
+``mcap.writer.Writer.flush()`` (public since mcap 1.4) ends the chunk in
+progress, writes it with its message index and flushes the stream. The thread
+calls it every ``flush_interval_s``, so a process killed with SIGKILL leaves a
+file whose data up to the last flush is in the kernel; ``os.fsync`` every
+``fsync_interval_s`` bounds what a power cut loses. A file is rotated (finished,
+and the next index opened) when it reaches ``rotate_max_bytes`` (checked
+between batches, so a file may pass it by about one chunk) or is
+``rotate_max_duration_s`` old.
+
+Any ``OSError`` while writing stops the recording with one logged error that
+names the path and the errno (:attr:`WriterThread.failure`); later items are
+counted as dropped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final
+
+from service.recording import channels
+from service.recording.run_files import OpenFile, RunFiles, errno_text, fsync_directory
+
+logger = logging.getLogger("service.recording.recorder")
+
+#: How often /recorder/stats is written, at most (also at the end of each file).
+STATS_INTERVAL_S: Final = 1.0
+#: Items the writer thread handles before it looks at its clocks again.
+BATCH: Final = 256
+
+# Queue items: (kind, topic, payload, log_time_ns, message_count)
+Item = tuple[int, str, Any, int, int]
+KIND_MESSAGE: Final = 0
+KIND_STEP: Final = 1
+STOP: Final[Item] = (-1, "", None, 0, 0)
+
+
+@dataclass(frozen=True, slots=True)
+class RecorderFailure:
+    """Why the recording stopped."""
+
+    path: Path
+    errno: int | None
+    message: str
+
+    def __str__(self) -> str:
+        return self.message
+
+
+class WriterThread:
+    """The queue and the thread that empties it into the run's files."""
+
+    def __init__(self, files: RunFiles, *, queue_max_messages: int, flush_interval_s: float,
+                 fsync_interval_s: float, rotate_max_bytes: int | None,
+                 rotate_max_duration_s: float | None) -> None:
+        self.files = files
+        self.flush_interval_s = flush_interval_s
+        self.fsync_interval_s = fsync_interval_s
+        self.rotate_max_bytes = rotate_max_bytes
+        self.rotate_max_duration_s = rotate_max_duration_s
+        self.queue: queue.Queue[Item] = queue.Queue(maxsize=queue_max_messages)
+        self.accepting = False
+        self.failure: RecorderFailure | None = None
+        self.file: OpenFile | None = None
+        self.file_index = 0
+        self.written = 0
+        self.dropped = 0
+        self.rejected = 0
+        self.bytes = 0
+        self._bytes_closed_files = 0
+        self._lock = threading.Lock()
+        self._stop_event = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._overflow_warned = False
+        self._rejected_topics: set[str] = set()
+
+    # --- the callers' side ----------------------------------------------------------------------
+
+    def put(self, item: Item) -> None:
+        if not self.accepting:
+            self.count_dropped(item[4])
+            return
+        try:
+            self.queue.put_nowait(item)
+        except queue.Full:
+            self.count_dropped(item[4])
+            if not self._overflow_warned:
+                self._overflow_warned = True
+                logger.warning("recorder queue full (%d waiting): dropping records, counted in %s",
+                               self.queue.maxsize, channels.TOPIC_RECORDER_STATS)
+
+    def count_dropped(self, count: int) -> None:
+        with self._lock:
+            self.dropped += count
+
+    # --- lifecycle --------------------------------------------------------------------------------
+
+    def start(self, first: OpenFile) -> None:
+        """Write into ``first`` (already open) from now on."""
+        self.file = first
+        self.file_index = 0
+        self.accepting = True
+        self._thread = threading.Thread(target=self._main, name="mcap-recorder", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Refuse new items; the thread writes what is queued, finishes the file and ends."""
+        self.accepting = False
+        self._stop_event.set()
+        with contextlib.suppress(queue.Full):  # the thread sees the stop event once the queue is empty
+            self.queue.put_nowait(STOP)
+
+    def join(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
+
+    # --- the thread -------------------------------------------------------------------------------
+
+    def _main(self) -> None:
+        try:
+            self._loop()
+        except OSError as exc:
+            self._fail(exc)
+        except BaseException as exc:  # a bug must not kill recording silently
+            logger.exception("recorder writer thread failed")
+            self._fail(exc)
+        finally:
+            if self.failure is not None:
+                self._discard_until_stopped()
+
+    def _loop(self) -> None:
+        now = time.monotonic()
+        next_stats = now + min(STATS_INTERVAL_S, self.flush_interval_s)
+        next_flush = now + self.flush_interval_s
+        next_fsync = now + self.fsync_interval_s
+        closing = False
+        while True:
+            opened = self.file
+            assert opened is not None
+            closing = closing or self._stop_event.is_set()
+            # Once close() was called, everything queued before it is written (rotating as usual).
+            wait_s = None if closing else max(0.0, min(next_stats, next_flush) - time.monotonic())
+            handled = self._take_batch(opened, wait_s)
+            if closing and handled == 0:
+                break
+            now = time.monotonic()
+            if self._rotation_due(opened, now):
+                self._rotate(opened)
+                now = time.monotonic()
+                next_stats = now + min(STATS_INTERVAL_S, self.flush_interval_s)
+                next_flush = now + self.flush_interval_s
+                next_fsync = now + self.fsync_interval_s
+                continue
+            if now >= next_stats:
+                self._write_stats(opened)
+                opened.add_map_transform()
+                next_stats = now + min(STATS_INTERVAL_S, self.flush_interval_s)
+            if now >= next_flush:
+                self._flush(opened)
+                next_flush = now + self.flush_interval_s
+            if now >= next_fsync:
+                os.fsync(opened.stream.fileno())
+                next_fsync = now + self.fsync_interval_s
+        opened = self.file
+        assert opened is not None
+        self._finish_file(opened)
+        fsync_directory(self.files.directory)
+        logger.info("recording finished: %s (%d messages, %d dropped)", opened.path, self.written, self.dropped)
+
+    def _take_batch(self, opened: OpenFile, wait_s: float | None) -> int:
+        """Handle up to ``BATCH`` queued items, waiting up to ``wait_s`` for the first
+        (None: not at all). Returns how many were handled (the stop sentinel is not counted)."""
+        try:
+            item = self.queue.get_nowait() if wait_s is None else self.queue.get(timeout=wait_s)
+        except queue.Empty:
+            return 0
+        handled = 0
+        while True:
+            if item is not STOP:
+                self._handle(opened, item)
+                handled += 1
+            if handled >= BATCH:
+                return handled
+            try:
+                item = self.queue.get_nowait()
+            except queue.Empty:
+                return handled
+
+    def _handle(self, opened: OpenFile, item: Item) -> None:
+        kind, topic, payload, log_time_ns, count = item
+        try:
+            if isinstance(log_time_ns, bool) or not isinstance(log_time_ns, int) or not 0 <= log_time_ns < 2**64:
+                raise ValueError(f"log_time_ns={log_time_ns!r} is not an unsigned 64-bit nanosecond time")
+            if kind == KIND_STEP:
+                encoded = [(t, channels.encode(m)) for t, m in channels.step_messages(payload, log_time_ns)]
+            else:
+                if topic not in channels.CHANNELS:
+                    raise ValueError(f"unknown topic {topic!r} (not in service.recording.channels.CHANNELS)")
+                encoded = [(topic, channels.encode(payload))]
+        except (TypeError, ValueError, AttributeError) as exc:
+            with self._lock:
+                self.rejected += count
+            if topic not in self._rejected_topics:
+                self._rejected_topics.add(topic)
+                logger.warning("recorder refused a message on %s: %s (further ones on this topic are "
+                               "counted in %s, not logged)", topic, exc, channels.TOPIC_RECORDER_STATS)
+            return
+        for t, data in encoded:
+            opened.add(t, data, log_time_ns)
+
+    def _rotation_due(self, opened: OpenFile, now: float) -> bool:
+        if self.rotate_max_bytes is not None and opened.size_bytes() >= self.rotate_max_bytes:
+            return True
+        return (self.rotate_max_duration_s is not None
+                and now - opened.opened_monotonic_s >= self.rotate_max_duration_s)
+
+    def _rotate(self, opened: OpenFile) -> None:
+        self._finish_file(opened)
+        self.file = self.files.open(self.file_index + 1)
+        self.file_index += 1
+        fsync_directory(self.files.directory)
+        logger.info("recording continues in %s", self.file.path)
+
+    def _finish_file(self, opened: OpenFile) -> None:
+        self.files.active_path = opened.path
+        self._write_stats(opened)
+        flushed, size = opened.finish()
+        self.written += flushed
+        self._bytes_closed_files += size
+        self.bytes = self._bytes_closed_files
+
+    def _flush(self, opened: OpenFile) -> None:
+        self.written += opened.flush()
+        self.bytes = self._bytes_closed_files + opened.size_bytes()
+
+    def _write_stats(self, opened: OpenFile) -> None:
+        queue_depth = self.queue.qsize()
+        message = {
+            "t_monotonic_s": time.monotonic(),
+            "run_id": self.files.run_id,
+            "file_index": self.file_index,
+            "messages_written": self.written + opened.unflushed_messages + 1,
+            "messages_dropped": self.dropped,
+            "messages_rejected": self.rejected,
+            "bytes_written": self._bytes_closed_files + opened.size_bytes(),
+            "queue_depth": queue_depth,
+        }
+        if self._overflow_warned and queue_depth < self.queue.maxsize // 2:
+            self._overflow_warned = False  # the next overflow is a new episode, worth a warning
+        opened.add(channels.TOPIC_RECORDER_STATS, channels.encode(message), time.time_ns())
+
+    def _fail(self, exc: BaseException) -> None:
+        path = self.files.active_path
+        self.accepting = False
+        code = exc.errno if isinstance(exc, OSError) else None
+        detail = errno_text(exc) if isinstance(exc, OSError) else f"{type(exc).__name__}: {exc}"
+        lost = 0
+        if self.file is not None:
+            lost = self.file.unflushed_messages
+            self.file.unflushed_messages = 0
+            self.file.close_quietly()
+        with self._lock:
+            self.dropped += lost
+        self.failure = RecorderFailure(path=path, errno=code,
+                                       message=f"recording stopped: cannot write {path}: {detail}")
+        logger.error("%s; the run goes on unrecorded (%d unflushed messages lost; the file is recovered on "
+                     "the next start)", self.failure.message, lost)
+
+    def _discard_until_stopped(self) -> None:
+        """After a failure: keep the queue empty (counting drops) until stop()."""
+        while True:
+            try:
+                item = self.queue.get(timeout=0.5)
+            except queue.Empty:
+                if self._stop_event.is_set():
+                    return
+                continue
+            if item is STOP:
+                return
+            self.count_dropped(item[4])
