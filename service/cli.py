@@ -51,7 +51,8 @@ def cmd_scenario(args: argparse.Namespace) -> int:
             from service.recording.recorder import Recorder
 
             recorder = stack.enter_context(Recorder(
-                args.mcap, run_prefix=f"scenario-{config.name}",
+                # Lock step: no real time is at stake, so a full queue waits for the writer, never drops.
+                args.mcap, run_prefix=f"scenario-{config.name}", backpressure=True,
                 metadata={"neurotrack.config": {"yaml": path.read_text(), "source": str(path)}}))
             start_ns = time.time_ns()  # log times follow the simulated clock, so the log plays back at pace
             write_step = recorder.write_step

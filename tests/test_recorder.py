@@ -277,6 +277,32 @@ def test_a_full_queue_drops_and_counts_and_never_blocks(
     assert by_topic(messages, "/recorder/stats")[-1]["messages_dropped"] == 40
 
 
+def test_backpressure_waits_for_the_writer_and_drops_nothing(
+        tmp_path: Path, gated_writer: tuple[threading.Event, threading.Event]) -> None:
+    """Lock step: with the writer held, a full queue makes the caller wait instead of dropping."""
+    entered, release = gated_writer
+    recorder = Recorder(tmp_path, queue_max_messages=10, backpressure=True)
+    written = threading.Event()
+
+    def produce() -> None:
+        for i in range(200):
+            recorder.write("/state", channels.state_message(float(i), "a", "b", f"n{i}"))
+        written.set()
+
+    with recorder:
+        producer = threading.Thread(target=produce)
+        producer.start()
+        assert entered.wait(10.0), "the writer never took the first message"
+        assert not written.wait(0.3), "the producer went on past a full queue"
+        assert recorder.stats().messages_dropped == 0
+        release.set()
+        producer.join(30.0)
+        assert written.is_set()
+    messages, _, _ = read_all(recorder.files[0])
+    assert [m["reason"] for m in by_topic(messages, "/state")] == [f"n{i}" for i in range(200)]
+    assert by_topic(messages, "/recorder/stats")[-1]["messages_dropped"] == 0
+
+
 def test_async_with_and_close_never_block_the_loop(
         tmp_path: Path, gated_writer: tuple[threading.Event, threading.Event]) -> None:
     entered, release = gated_writer

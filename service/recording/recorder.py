@@ -86,6 +86,9 @@ class Recorder:
     thread (a step, which writes four messages, takes one place). At 100 Hz
     with wheel feedback and raw traffic a daemon makes some 700 calls a second.
 
+    ``backpressure``: a full queue makes ``write*`` wait for room instead of dropping. For a
+    lock-step simulation only, where no real time is at stake: never on a control loop.
+
     Use as ``with recorder:`` or ``async with recorder:``; :meth:`close`
     finishes the file (summary, indexes) and is safe to call twice.
     """
@@ -104,6 +107,7 @@ class Recorder:
         compression: Compression = "zstd",
         chunk_size_bytes: int = 1024 * 1024,
         recover_on_start: bool = True,
+        backpressure: bool = False,
     ) -> None:
         problems: list[str] = []
         if not _PREFIX_RE.match(run_prefix):
@@ -148,7 +152,8 @@ class Recorder:
                                    flush_interval_s)
         self._writer = WriterThread(self._run_files, queue_max_messages=queue_max_messages,
                                     flush_interval_s=flush_interval_s, fsync_interval_s=fsync_interval_s,
-                                    rotate_max_bytes=rotate_max_bytes, rotate_max_duration_s=rotate_max_duration_s)
+                                    rotate_max_bytes=rotate_max_bytes, rotate_max_duration_s=rotate_max_duration_s,
+                                    backpressure=backpressure)
         self._leftovers = LeftoverRecovery(self.directory, run_prefix, lambda: self._run_files.paths)
         self._lock = threading.Lock()
         self._state: Literal["new", "open", "closing", "closed"] = "new"
@@ -249,8 +254,8 @@ class Recorder:
     def write(self, topic: str, message: dict[str, Any], log_time_ns: int | None = None) -> None:
         """Queue one message on ``topic`` (one of :data:`service.recording.channels.CHANNELS`).
 
-        Never blocks, never raises. The recorder takes the dict over: the caller must
-        not change it afterwards. ``log_time_ns`` defaults to the wall clock now.
+        Never blocks (unless made with ``backpressure``), never raises. The recorder takes
+        the dict over: the caller must not change it afterwards. ``log_time_ns`` defaults to the wall clock now.
         """
         self._writer.put((KIND_MESSAGE, topic, message, time.time_ns() if log_time_ns is None else log_time_ns, 1))
 

@@ -1,7 +1,9 @@
 """The recorder's writer thread: the queue the callers fill, batching, flush/fsync, rotation, failure.
 
 The callers' side only puts items on a bounded queue (:meth:`WriterThread.put`
-never blocks and never raises: a full queue drops the item and counts it). The
+never blocks and never raises: a full queue drops the item and counts it). With
+``backpressure`` (a lock-step simulation, where no real time is at stake) a
+full queue makes the caller wait for room instead, so nothing is dropped. The
 thread takes items in batches, turns them into JSON, feeds the ``mcap`` writer
 (which compresses chunks) and owns the open file.
 
@@ -65,8 +67,9 @@ class WriterThread:
 
     def __init__(self, files: RunFiles, *, queue_max_messages: int, flush_interval_s: float,
                  fsync_interval_s: float, rotate_max_bytes: int | None,
-                 rotate_max_duration_s: float | None) -> None:
+                 rotate_max_duration_s: float | None, backpressure: bool = False) -> None:
         self.files = files
+        self.backpressure = backpressure
         self.flush_interval_s = flush_interval_s
         self.fsync_interval_s = fsync_interval_s
         self.rotate_max_bytes = rotate_max_bytes
@@ -93,6 +96,9 @@ class WriterThread:
         if not self.accepting:
             self.count_dropped(item[4])
             return
+        if self.backpressure:
+            self._put_waiting(item)
+            return
         try:
             self.queue.put_nowait(item)
         except queue.Full:
@@ -101,6 +107,17 @@ class WriterThread:
                 self._overflow_warned = True
                 logger.warning("recorder queue full (%d waiting): dropping records, counted in %s",
                                self.queue.maxsize, channels.TOPIC_RECORDER_STATS)
+
+    def _put_waiting(self, item: Item) -> None:
+        """Back-pressure: wait for room, as long as the thread takes items (a failure or close ends
+        the wait, and the item is counted as dropped)."""
+        while self.accepting:
+            try:
+                self.queue.put(item, timeout=0.2)
+                return
+            except queue.Full:
+                continue
+        self.count_dropped(item[4])
 
     def count_dropped(self, count: int) -> None:
         with self._lock:
