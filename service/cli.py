@@ -60,7 +60,13 @@ def cmd_scenario(args: argparse.Namespace) -> int:
             def on_step(step: TrackerStep) -> None:
                 write_step(step, log_time_ns=start_ns + round(step.t_s * 1e9))
 
-        result = run_scenario(build_scenario(config, path.parent), on_step=on_step)
+        scenario = build_scenario(config, path.parent)
+        if recorder is not None:
+            from service.recording.channels import TOPIC_PLANNED_PATH, planned_path_message, planned_path_points
+
+            recorder.write(TOPIC_PLANNED_PATH, planned_path_message(planned_path_points(scenario.reference), start_ns),
+                           log_time_ns=start_ns)
+        result = run_scenario(scenario, on_step=on_step)
         if recorder is not None:
             for feedback in result.feedback:
                 recorder.write_feedback(feedback, log_time_ns=start_ns + round(feedback.measured_monotonic_s * 1e9))
@@ -81,6 +87,8 @@ def cmd_scenario(args: argparse.Namespace) -> int:
         for plot in plot_files:
             print(f"  plot: {plot}")
         if recorder is not None:
+            stats = recorder.stats()
+            print(f"  recorded {stats.messages_written} messages, dropped {stats.messages_dropped}")
             for file in recorder.files:
                 print(f"  log:  {file}")
     return 0
@@ -156,8 +164,10 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
             await stack.enter_async_context(link)
             background.append(link.run())
         sinks = [sink for sink in (recorder, observer) if sink is not None]
-        loop = ControlLoop(config, assembly.pose_source, assembly.actuator, assembly.reference_factory,
-                           telemetry=TeeTelemetry(*sinks), notifier=notifier)
+        telemetry = TeeTelemetry(*sinks)
+        loop = ControlLoop(config, assembly.pose_source, assembly.actuator,
+                           recording_planned_path(assembly.reference_factory, telemetry),
+                           telemetry=telemetry, notifier=notifier)
         event_loop = asyncio.get_running_loop()
         for signum in (signal.SIGTERM, signal.SIGINT):
             event_loop.add_signal_handler(signum, loop.request_stop, signal.Signals(signum).name)
@@ -175,6 +185,18 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
                                         **(summary.metrics or {})})
     _print_run_summary(summary, counters, recorder)
     return summary
+
+
+def recording_planned_path(factory: Any, telemetry: Any) -> Any:
+    """The reference factory, writing the path it made on ``/path/planned`` (local_ned) first."""
+    from service.recording.channels import TOPIC_PLANNED_PATH, planned_path_message, planned_path_points
+
+    async def reference(robot: Any) -> Any:
+        made = await factory(robot)
+        telemetry.write(TOPIC_PLANNED_PATH, planned_path_message(planned_path_points(made), time.time_ns()))
+        return made
+
+    return reference
 
 
 def embedded_simulator(config: DaemonConfig, base_dir: Path, faults: Sequence[Any] = ()) -> Any:
@@ -196,6 +218,9 @@ def embedded_simulator(config: DaemonConfig, base_dir: Path, faults: Sequence[An
 
 def _print_run_summary(summary: Any, counters: dict[str, dict[str, int]], recorder: Any) -> None:
     print(f"run ended: {summary.ended_by} (exit code {summary.exit_code})")
+    if recorder is not None and recorder.stats().messages_dropped:
+        print(f"  DROPPED: the recorder dropped {recorder.stats().messages_dropped} message(s): the log is not "
+              "every record (neurotrack review shows where)")
     for cause in summary.failsafes:
         print(f"  failsafe: {cause}")
     print(f"  control cycles {summary.cycles}, deadline overruns {summary.overruns}")

@@ -92,6 +92,9 @@ def test_every_channel_round_trips_and_validates_against_its_schema(tmp_path: Pa
                                                "w_radps": 0.5, "left_radps": 11.25, "right_radps": 8.75})
             recorder.write_state(1000.0, "idle", "tracking", "start requested")
             recorder.write_failsafe(1000.4, "pose stale for 0.3 s", "stopping")
+            planned = [(0.0, 0.0), (2.0, 0.0), (2.0, 3.0)]
+            planned_ns = time.time_ns()
+            recorder.write("/path/planned", channels.planned_path_message(planned, planned_ns), planned_ns)
             recorder.tap("/can/rx", {"t_monotonic_s": 1000.1, "arbitration_id": 0x29, "dlc": 8,
                                      "data_hex": "0011223344556677", "is_error_frame": False,
                                      "is_remote_frame": False, "node_id": 1, "name": "Get_Encoder_Estimates",
@@ -134,6 +137,11 @@ def test_every_channel_round_trips_and_validates_against_its_schema(tmp_path: Pa
     q = poses[5]["pose"]["orientation"]
     assert poses[5]["frame_id"] == "local_ned"
     assert math.isclose(2.0 * math.atan2(q["z"], q["w"]), steps[5].pose.theta_rad)
+    [path_message] = by_topic(messages, "/path/planned")
+    assert path_message["frame_id"] == "local_ned"
+    assert channels.planned_path_from_message(path_message) == planned
+    q = path_message["poses"][1]["orientation"]  # facing the next waypoint: east, +pi/2 from north
+    assert math.isclose(2.0 * math.atan2(q["z"], q["w"]), math.pi / 2)
     transforms = by_topic(messages, "/tf")
     assert sum(1 for tf in transforms if tf["child_frame_id"] == "base_link") == len(steps)
     assert any(tf["parent_frame_id"] == "map" and tf["child_frame_id"] == "local_ned" for tf in transforms)

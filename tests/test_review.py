@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import json
 import math
 from pathlib import Path
@@ -14,7 +15,7 @@ import pytest
 from service.recording import channels
 from service.recording.mcap_recovery import recover
 from service.recording.recorder import Recorder
-from service.recording.review import load_run, main_review, split_segments
+from service.recording.review import EXIT_DAMAGED, main_review, review
 from service.tracking.metrics import tracking_metrics
 from service.tracking.telemetry import TrackerStep
 from service.tracking.types import Pose2D, WheelFeedback, WheelSpeeds
@@ -93,8 +94,10 @@ def test_review_of_a_complete_run(tmp_path: Path) -> None:
     result = review_json(recorder.files, tmp_path, plots=False)
     same_metrics(result["metrics"], dict(tracking_metrics(steps)))
     assert len(result["segments"]) == 1
+    # t_rel_s: on the axis of the plots, from the run's first record (the state change 1 ms before T0)
     assert result["failsafes"] == [{"log_time_ns": result["failsafes"][0]["log_time_ns"], "t_monotonic_s": 503.1,
-                                    "cause": "pose stale for 0.35 s", "state": "stopping"}]
+                                    "t_rel_s": pytest.approx(2.992), "cause": "pose stale for 0.35 s",
+                                    "state": "stopping"}]
     assert result["dropped_messages"] == 0
     assert result["metadata"]["neurotrack.config"]["source"] == "config/demo.yaml"
     assert result["recorded_summaries"][0]["steps"] == 300
@@ -128,15 +131,16 @@ def test_segments_split_at_state_transitions_restarts_and_gaps(tmp_path: Path) -
             later = TrackerStep(**{**{f: getattr(step, f) for f in step.__dataclass_fields__},
                                    "t_s": step.t_s + 20.0})
             recorder.write_step(later, log_time_ns=T0_NS + 14 * 10**9 + round(later.t_s * 1e9))
-    run = load_run(recorder.files)
-    segments = split_segments(run)
+    segments = review(recorder.files, write_plots=False).segments
     assert [(s.start, s.stop) for s in segments] == [(0, 100), (100, 250), (250, 300)]
     assert segments[0].end_reason == "state transition"
     assert segments[1].state == "tracking" and segments[1].end_reason.startswith("gap of")
     result = review_json(recorder.files, tmp_path, plots=True)
     same_metrics(result["segments"][1]["metrics"], dict(tracking_metrics(second)))
     same_metrics(result["segments"][0]["metrics"], dict(tracking_metrics(first)))
-    assert sorted(p.name for p in (tmp_path / "review").glob("segment02-*.png"))[0] == "segment02-errors.png"
+    # One set of plots for the run, the segments marked on its time axis (not a set per segment).
+    assert sorted(p.name for p in (tmp_path / "review").glob("*.png")) == \
+        ["errors.png", "neurons.png", "path.png", "velocities.png", "wheels.png"]
 
 
 def test_review_of_a_recovered_file_and_of_an_incomplete_one(tmp_path: Path) -> None:
@@ -199,3 +203,106 @@ def test_a_file_that_is_not_mcap_is_an_error_naming_it(tmp_path: Path) -> None:
     (tmp_path / "empty").mkdir()
     code, _, err = run_review([tmp_path / "empty"], tmp_path)
     assert code != 0 and "no .mcap files" in err
+
+
+def _chunk_offsets(path: Path) -> list[tuple[int, int, int, int]]:
+    """(offset, length, start_ns, end_ns) of each chunk, from the file's index."""
+    from mcap.reader import make_reader
+
+    with path.open("rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None
+    return [(c.chunk_start_offset, c.chunk_length, c.message_start_time, c.message_end_time)
+            for c in summary.chunk_indexes]
+
+
+def test_a_flipped_byte_in_a_chunk_is_reported_with_where_and_how_much_and_fails(tmp_path: Path) -> None:
+    steps = [make_step(0.01 * i) for i in range(3000)]
+    recorder = record(tmp_path / "logs", steps=steps, chunk_size_bytes=20_000, flush_interval_s=0.01)
+    [path] = recorder.files
+    chunks = _chunk_offsets(path)
+    assert len(chunks) > 5
+    offset, length, start_ns, end_ns = chunks[len(chunks) // 2]
+    data = bytearray(path.read_bytes())
+    data[offset + length - 100] ^= 0x01  # inside the compressed records, not the chunk's own header
+    path.write_bytes(bytes(data))
+
+    code, text, err = run_review([path], tmp_path)
+    assert code == EXIT_DAMAGED
+    assert f"DAMAGED: {path.name} bytes {offset}..{offset + length}" in text
+    assert "DATA MISSING" in text and "missing" in err
+    result = json.loads(run_review([path], tmp_path, json_out=True, plots=False)[1])
+    [damage] = result["damage"]
+    assert (damage["offset"], damage["start_ns"], damage["end_ns"]) == (offset, start_ns, end_ns)
+    lost = damage["messages_lost"]
+    assert lost["/tracker/step"] > 0
+    assert result["missing_messages"] == lost  # all that is missing is the damaged chunk's
+    assert result["metrics"]["steps"] == len(steps) - lost["/tracker/step"]
+    assert result["exit_code"] == EXIT_DAMAGED
+    # The steps the damaged chunk held are a hole explained by the damage, not a new segment.
+    assert len(result["segments"]) == 1
+
+
+def test_a_crashed_file_and_its_recovery_in_one_folder_are_one_run(tmp_path: Path) -> None:
+    steps = [make_step(0.01 * i) for i in range(2000)]
+    logs = tmp_path / "logs"
+    recorder = record(logs, steps=steps, flush_interval_s=0.01, chunk_size_bytes=20_000)
+    [path] = recorder.files
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) * 2 // 3])  # as a crash leaves it
+    recovered = logs / path.name.replace(".mcap", ".recovered.mcap")
+    recover(path, recovered)
+
+    result = review_json([logs], tmp_path, plots=False)
+    assert result["files"] == [str(recovered)]
+    assert result["duplicates"] == [{"skipped": str(path), "read": str(recovered)}]
+    kept = result["metrics"]["steps"]
+    assert 0 < kept < len(steps)
+    assert len(result["segments"]) == 1
+    assert result["messages"]["/tracker/step"] == kept
+    code, text, _ = run_review([logs], tmp_path, plots=False)
+    assert code == 0 and f"the same file of the same run as {recovered.name}" in text
+
+
+def test_a_gap_the_recorder_dropped_is_a_hole_not_a_segment(tmp_path: Path) -> None:
+    """Steps missing while the recorder counted drops: one segment, and the drops at the top."""
+    before = [make_step(0.01 * i) for i in range(150)]
+    after = [make_step(0.01 * i) for i in range(250, 400)]  # 1 s of steps missing, t_s going on
+    recorder = Recorder(tmp_path / "logs")
+    with recorder:
+        run_id = recorder.run_id
+        stat = {"t_monotonic_s": 0.0, "run_id": run_id, "file_index": 0, "messages_written": 1,
+                "messages_rejected": 0, "bytes_written": 1, "queue_depth": 0}
+        recorder.write("/recorder/stats", {**stat, "messages_dropped": 0}, log_time_ns=T0_NS + 10**9)
+        for step in [*before, *after]:
+            recorder.write_step(step, log_time_ns=T0_NS + round(step.t_s * 1e9))
+        # what the recorder's own stats say after such an episode: the drop count went up
+        recorder.write("/recorder/stats", {**stat, "messages_dropped": 400}, log_time_ns=T0_NS + 3 * 10**9)
+    code, text, _ = run_review(recorder.files, tmp_path, plots=False)
+    assert code == 0
+    lines = text.splitlines()
+    assert any(line.startswith("DROPPED: the recorder dropped 400 message(s)") for line in lines[:6])
+    assert any(line.startswith("holes in /tracker/step: 1 (1.01 s") for line in lines[:7]), text
+    result = review_json(recorder.files, tmp_path, plots=False)
+    assert len(result["segments"]) == 1 and result["gaps"][0]["explained_by"] == "dropped"
+    # The command's change across the hole is unknown: the metrics are those of the two stretches.
+    peak = max(tracking_metrics(before)["peak_accel_mps2"],  # type: ignore[type-var]
+               _peak_without_the_first_change(after))
+    assert result["metrics"]["peak_accel_mps2"] == pytest.approx(peak)
+    assert result["metrics"]["steps"] == len(before) + len(after)
+
+
+def _peak_without_the_first_change(steps: list[TrackerStep]) -> float:
+    return max(abs(b.v_c_mps - a.v_c_mps) / b.dt_s for a, b in itertools.pairwise(steps))
+
+
+def test_review_memory_holds_decimated_series_only() -> None:
+    from service.recording.plots import Decimated
+
+    series = Decimated(("t", "x"), max_points=100)
+    for i in range(100_000):
+        series.add((float(i), float(i)))
+    assert len(series) <= 200
+    arrays = series.arrays()
+    assert arrays["t"][0] == 0.0 and arrays["t"][-1] == 99_999.0  # first and last kept
+    assert (arrays["t"][1:-1] % series.stride == 0).all()

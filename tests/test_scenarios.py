@@ -134,13 +134,23 @@ def test_scenario_cli_names_a_bad_field(tmp_path: Path, capsys: pytest.CaptureFi
 
 
 def test_scenario_mcap_holds_the_channels_of_a_field_run(tmp_path: Path) -> None:
-    from service.recording.review import load_run
+    from mcap.reader import make_reader
+
+    from service.recording.review import review
 
     assert main(["scenario", "realistic-discrete", "--json", "--no-plots", "--mcap", str(tmp_path)]) == 0
-    run_log = load_run(sorted(tmp_path.glob("*.mcap")))
-    for topic in ("/tracker/step", "/pose", "/desired_pose", "/tf", "/wheels/feedback", "/summary"):
+    [log] = sorted(tmp_path.glob("*.mcap"))
+    result = review([log], write_plots=False)
+    run_log = result.run
+    for topic in ("/tracker/step", "/pose", "/desired_pose", "/tf", "/wheels/feedback", "/summary",
+                  "/path/planned"):
         assert run_log.topic_counts[topic] > 0, topic
-    assert len(run_log.steps) == len(run_log.feedback)
+    assert run_log.topic_counts["/tracker/step"] == run_log.topic_counts["/wheels/feedback"]
+    assert run_log.dropped_messages() == 0 and result.exit_code == 0
+    # The planned path is the waypoints of config/paths/paper-discrete.yaml, in local_ned.
+    assert run_log.planned_path == [(5.0, 5.0), (7.0, 5.0), (7.0, 8.0), (10.0, 15.0)]
     # Log times follow the simulated clock: the log plays back at its own pace.
-    span_s = (run_log.step_log_times_ns[-1] - run_log.step_log_times_ns[0]) / 1e9
-    assert span_s == pytest.approx(run_log.steps[-1].t_s - run_log.steps[0].t_s, abs=1e-6)
+    with log.open("rb") as stream:
+        times = [m.log_time for _, _, m in make_reader(stream).iter_messages(topics=["/tracker/step"])]
+    span_s = (times[-1] - times[0]) / 1e9
+    assert span_s == pytest.approx(result.metrics["duration_s"], abs=1e-6)

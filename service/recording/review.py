@@ -1,27 +1,43 @@
 """Reading runs back: ``neurotrack review LOG.mcap [...]``.
 
-Loads one run from one or more MCAP files (a rotated set, a directory, a glob;
-ordered by time), a file the recorder recovered, or a file a crash left
+Reviews one run from one or more MCAP files (a rotated set, a directory, a
+glob; ordered by time), a file the recorder recovered, or a file a crash left
 incomplete (its complete records are read, with a warning). A log that holds
 only some channels is reviewed for what it has.
 
-Prints the tracking metrics (:func:`service.tracking.metrics.tracking_metrics`) for the
-run and for each tracking segment, the failsafe events, the state
-transitions, the recorder's dropped-message count and the run's
-configuration; writes the plots of :mod:`service.recording.plots`, and with ``--csv``
-the time series as CSV.
+It never lies about what it read:
+
+- every chunk's CRC is checked (:mod:`service.recording.log_reader`); a
+  damaged chunk is reported with the file, the byte range, the log-time range
+  and the messages it held, and the review exits with :data:`EXIT_DAMAGED`
+  when the files' own statistics promise messages it could not read;
+- the messages the recorder dropped are printed at the top, with the gaps
+  they left in ``/tracker/step``;
+- a crashed file and its ``.recovered.mcap`` are one file of one run: the
+  complete copy is read, once.
+
+It streams: messages are decoded one at a time into running metrics
+(:class:`service.tracking.metrics.MetricsAccumulator`) and decimated plot
+series, so memory stays bounded whatever the log's size, and time is linear
+in it. With ``--csv`` every step, feedback and event is written as it is read.
 
 A *segment* is a contiguous stretch of ``/tracker/step`` records: a new one
 begins at every ``/state`` transition, where the tracking time ``t_s`` goes
 back (tracking restarted), and at a gap in the steps longer than
-``max(0.5 s, 10 median steps)``.
+``max(0.5 s, 10 typical steps)`` that neither dropped messages nor a damaged
+chunk explain. Steps missing because the recorder dropped them, or because a
+chunk was damaged, leave a *hole*: the segment goes on, and the change of the
+command across the hole (unknown) is not counted in the per-step metrics.
+
+Times are printed, and plotted, on one axis: seconds since the run's first
+record (``t=+12.345 s``), beside the monotonic clock the daemon stamped.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
-import glob
 import json
 import logging
 import math
@@ -34,19 +50,32 @@ from pathlib import Path
 from typing import IO, Any
 
 import yaml
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
-from mcap.records import Channel, Message, Metadata
 
 from service.recording import channels
-from service.recording.mcap_recovery import RecoveryError, Salvage, is_complete
-from service.tracking.metrics import tracking_metrics
+from service.recording.log_reader import (
+    Damage,
+    FileInfo,
+    LogReadError,
+    expand_paths,
+    one_per_run_file,
+    probe,
+    read_messages,
+)
+from service.recording.plots import Marker, PlotData
+from service.tracking.metrics import MetricsAccumulator
 from service.tracking.telemetry import TrackerStep
-from service.tracking.types import WheelFeedback
 
 logger = logging.getLogger(__name__)
 
 Metrics = dict[str, float | int | str | None]
+
+#: Exit codes of ``neurotrack review``.
+EXIT_OK = 0
+EXIT_UNREADABLE = 2
+#: Messages the files' statistics promise could not be read (a damaged chunk).
+EXIT_DAMAGED = 4
+
+__all__ = ["EXIT_DAMAGED", "EXIT_OK", "EXIT_UNREADABLE", "Review", "ReviewError", "expand_paths", "review"]
 
 
 class ReviewError(Exception):
@@ -58,7 +87,7 @@ class Event:
     """A ``/state`` transition or a ``/failsafe`` event."""
 
     log_time_ns: int
-    order: int  # position among the log's messages (ties in log time keep the recorded order)
+    order: int  # position among the log's events (ties in log time keep the recorded order)
     t_monotonic_s: float
     kind: str  # "state" or "failsafe"
     from_state: str
@@ -67,9 +96,35 @@ class Event:
 
 
 @dataclass(frozen=True, slots=True)
+class Gap:
+    """Steps missing from the log between two recorded steps."""
+
+    after_step: int  # index of the step before the gap
+    from_ns: int
+    to_ns: int
+    missing_s: float
+    #: "dropped" (the recorder counted drops meanwhile), "damaged" (a damaged chunk held them),
+    #: or "" (neither: a new segment begins)
+    explained_by: str = ""
+
+
+@dataclass
+class _Piece:
+    """A stretch of steps with no boundary and no gap inside (holes allowed)."""
+
+    start: int
+    stop: int
+    state: str
+    begins: str  # "start", "state transition", "tracking restarted", "gap"
+    accumulator: MetricsAccumulator = field(default_factory=MetricsAccumulator)
+    gap: Gap | None = None
+    t_rel_s: float = 0.0  # its first step on the review's time axis
+
+
+@dataclass(frozen=True, slots=True)
 class Segment:
     index: int
-    start: int  # index of the first step in RunLog.steps
+    start: int  # index of the first step
     stop: int  # one past the last
     state: str  # the state in force (the last transition's to_state before it), "" if none
     end_reason: str  # "state transition", "tracking restarted", "gap of N s", "end of log"
@@ -77,228 +132,50 @@ class Segment:
 
 @dataclass
 class RunLog:
+    """What the review read (the steps themselves are not kept: see :class:`Review`)."""
+
     files: list[Path]
+    infos: list[FileInfo] = field(default_factory=list)
     incomplete_files: list[Path] = field(default_factory=list)
-    steps: list[TrackerStep] = field(default_factory=list)
-    step_log_times_ns: list[int] = field(default_factory=list)
-    feedback: list[WheelFeedback] = field(default_factory=list)
-    feedback_log_times_ns: list[int] = field(default_factory=list)
+    #: (skipped, kept): the same file of the same run given twice (a crashed file and its recovery).
+    duplicates: list[tuple[Path, Path]] = field(default_factory=list)
     states: list[Event] = field(default_factory=list)
     failsafes: list[Event] = field(default_factory=list)
-    stats: list[dict[str, Any]] = field(default_factory=list)
+    #: The last ``/recorder/stats`` of each run, and every (log time, run id, dropped so far).
+    last_stats: dict[str, dict[str, Any]] = field(default_factory=dict)
+    drop_history: list[tuple[int, str, int]] = field(default_factory=list)
     summaries: list[dict[str, Any]] = field(default_factory=list)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     topic_counts: Counter[str] = field(default_factory=Counter)
     malformed: Counter[str] = field(default_factory=Counter)
     log_levels: Counter[int] = field(default_factory=Counter)
     errors_logged: list[str] = field(default_factory=list)
+    errors_logged_count: int = 0
+    planned_path: list[tuple[float, float]] = field(default_factory=list)
+    steps: int = 0
+    holes: list[Gap] = field(default_factory=list)
+    first_log_time_ns: int | None = None
 
     def dropped_messages(self) -> int | None:
         """Messages the recorder dropped, summed over the runs in the log (the last
         ``/recorder/stats`` of each run); None when the log has no stats."""
-        last: dict[str, int] = {}
-        for stat in self.stats:
-            run = str(stat.get("run_id", ""))
-            last[run] = max(last.get(run, 0), int(stat.get("messages_dropped", 0)))
-        return sum(last.values()) if last else None
+        if not self.last_stats:
+            return None
+        return sum(int(stat.get("messages_dropped", 0)) for stat in self.last_stats.values())
 
+    def damage(self) -> list[Damage]:
+        return [d for info in self.infos for d in info.damage]
 
-# --- finding and ordering the files --------------------------------------------------------
+    def missing(self) -> Counter[str]:
+        """Messages the files' statistics promise that were not read, per topic."""
+        total: Counter[str] = Counter()
+        for info in self.infos:
+            total.update(info.missing())
+        return total
 
-def expand_paths(paths: Sequence[Path]) -> list[Path]:
-    """Files named, the ``*.mcap`` files of a directory, and glob patterns; each once."""
-    found: list[Path] = []
-    for given in paths:
-        text = str(given)
-        if given.is_dir():
-            matches = sorted(p for p in given.glob("*.mcap") if p.is_file())
-            if not matches:
-                raise ReviewError(f"{given}: no .mcap files in this directory")
-            found.extend(matches)
-        elif any(ch in text for ch in "*?["):
-            matches = sorted(Path(p) for p in glob.glob(text) if Path(p).is_file())
-            if not matches:
-                raise ReviewError(f"{given}: no file matches this pattern")
-            found.extend(matches)
-        elif given.is_file():
-            found.append(given)
-        else:
-            raise ReviewError(f"{given}: no such file")
-    unique: list[Path] = []
-    seen: set[Path] = set()
-    for path in found:
-        key = path.resolve()
-        if key not in seen:
-            seen.add(key)
-            unique.append(path)
-    return unique
-
-
-_RawMessage = tuple[str, str, int, bytes]  # topic, message encoding, log time, data
-
-
-#: The topics the review decodes; the others (poses, transforms, raw traffic) are only counted.
-REVIEWED_TOPICS = frozenset({
-    channels.TOPIC_STEP, channels.TOPIC_WHEEL_FEEDBACK, channels.TOPIC_STATE, channels.TOPIC_FAILSAFE,
-    channels.TOPIC_RECORDER_STATS, channels.TOPIC_SUMMARY, channels.TOPIC_LOG,
-})
-
-
-@dataclass
-class _FileContent:
-    path: Path
-    complete: bool
-    messages: list[_RawMessage] = field(default_factory=list)  # of REVIEWED_TOPICS only
-    counts: Counter[str] = field(default_factory=Counter)
-    first_log_time_ns: int | None = None
-
-    def add(self, topic: str, encoding: str, log_time_ns: int, data: bytes) -> None:
-        self.counts[topic] += 1
-        if self.first_log_time_ns is None or log_time_ns < self.first_log_time_ns:
-            self.first_log_time_ns = log_time_ns
-        if topic in REVIEWED_TOPICS:
-            self.messages.append((topic, encoding, log_time_ns, data))
-
-
-def _read_file(path: Path, metadata: dict[str, dict[str, str]]) -> _FileContent:
-    """The messages of one file (through the index when the file is complete, record by
-    record up to the damage when it is not)."""
-    if is_complete(path):
-        content = _FileContent(path, complete=True)
-        try:
-            with path.open("rb") as stream:
-                reader = make_reader(stream)
-                for _schema, channel, message in reader.iter_messages(log_time_order=True):
-                    content.add(channel.topic, channel.message_encoding, message.log_time, message.data)
-                for entry in reader.iter_metadata():
-                    metadata.setdefault(entry.name, dict(entry.metadata))
-            return content
-        except (McapError, ValueError, OSError) as exc:
-            logger.warning("%s: the summary says complete but reading failed (%s); reading record by "
-                           "record", path, exc)
-    content = _FileContent(path, complete=False)
-    topics: dict[int, tuple[str, str]] = {}
-    try:
-        for record in Salvage(path):
-            if isinstance(record, Channel):
-                topics[record.id] = (record.topic, record.message_encoding)
-            elif isinstance(record, Message):
-                topic, encoding = topics[record.channel_id]
-                content.add(topic, encoding, record.log_time, record.data)
-            elif isinstance(record, Metadata):
-                metadata.setdefault(record.name, dict(record.metadata))
-    except RecoveryError as exc:
-        raise ReviewError(str(exc)) from exc
-    content.messages.sort(key=lambda m: m[2])
-    return content
-
-
-def load_run(paths: Sequence[Path]) -> RunLog:
-    """Read every file (see :func:`expand_paths`) into one :class:`RunLog`, files ordered by
-    their first message's log time. Raises :class:`ReviewError` naming the file."""
-    files = expand_paths(paths)
-    if not files:
-        raise ReviewError("no log files given")
-    contents: list[_FileContent] = []
-    run = RunLog(files=[])
-    for path in files:
-        content = _read_file(path, run.metadata)
-        if not content.complete:
-            run.incomplete_files.append(path)
-            logger.warning("%s is incomplete (the writer did not finish it): reviewing its %d complete "
-                           "messages", path, content.counts.total())
-        contents.append(content)
-    contents.sort(key=lambda c: (c.first_log_time_ns or 0, str(c.path)))
-    run.files = [c.path for c in contents]
-    for content in contents:
-        run.topic_counts.update(content.counts)
-        for topic, encoding, log_time_ns, data in content.messages:
-            _ingest(run, topic, encoding, log_time_ns, data)
-    return run
-
-
-def _ingest(run: RunLog, topic: str, encoding: str, log_time_ns: int, data: bytes) -> None:
-    if encoding != channels.MESSAGE_ENCODING:
-        return
-    try:
-        body = json.loads(data)
-        if not isinstance(body, dict):
-            raise channels.MessageDecodeError(f"{topic}: not a JSON object")
-        if topic == channels.TOPIC_STEP:
-            run.steps.append(channels.step_from_message(body))
-            run.step_log_times_ns.append(log_time_ns)
-        elif topic == channels.TOPIC_WHEEL_FEEDBACK:
-            run.feedback.append(channels.feedback_from_message(body))
-            run.feedback_log_times_ns.append(log_time_ns)
-        elif topic == channels.TOPIC_STATE:
-            order = len(run.states) + len(run.failsafes)
-            run.states.append(Event(log_time_ns, order, float(body["t_monotonic_s"]), "state",
-                                    str(body["from_state"]), str(body["to_state"]), str(body.get("reason", ""))))
-        elif topic == channels.TOPIC_FAILSAFE:
-            order = len(run.states) + len(run.failsafes)
-            run.failsafes.append(Event(log_time_ns, order, float(body["t_monotonic_s"]), "failsafe", "",
-                                       str(body["state"]), str(body["cause"])))
-        elif topic == channels.TOPIC_RECORDER_STATS:
-            run.stats.append(body)
-        elif topic == channels.TOPIC_SUMMARY:
-            run.summaries.append(body)
-        elif topic == channels.TOPIC_LOG:
-            level = int(body.get("level", 0))
-            run.log_levels[level] += 1
-            if level >= 4:
-                run.errors_logged.append(str(body.get("message", "")))
-    except (ValueError, KeyError, TypeError) as exc:
-        run.malformed[topic] += 1
-        if run.malformed[topic] == 1:
-            logger.warning("malformed message on %s skipped: %s", topic, exc)
-
-
-# --- segments and metrics ------------------------------------------------------------------
-
-def split_segments(run: RunLog) -> list[Segment]:
-    """Split the steps into tracking segments (see the module docstring)."""
-    steps, times = run.steps, run.step_log_times_ns
-    if not steps:
-        return []
-    dts = [s.dt_s for s in steps if s.dt_s > 0.0]
-    gap_s = max(0.5, 10.0 * statistics.median(dts)) if dts else 0.5
-    transitions = sorted(run.states, key=lambda e: e.log_time_ns)
-    segments: list[Segment] = []
-    start = 0
-    k = 0  # transitions[:k] are at or before the current step
-
-    def state_before(time_ns: int) -> str:
-        current = ""
-        for event in transitions:
-            if event.log_time_ns > time_ns:
-                break
-            current = event.to_state
-        return current
-
-    while k < len(transitions) and transitions[k].log_time_ns <= times[0]:
-        k += 1
-    for i in range(1, len(steps)):
-        reason = ""
-        crossed = k
-        while crossed < len(transitions) and transitions[crossed].log_time_ns <= times[i]:
-            crossed += 1
-        if crossed > k:
-            reason = "state transition"
-        elif steps[i].t_s < steps[i - 1].t_s:
-            reason = "tracking restarted"
-        elif steps[i].t_s - steps[i - 1].t_s > gap_s or (times[i] - times[i - 1]) / 1e9 > gap_s:
-            gap = max(steps[i].t_s - steps[i - 1].t_s, (times[i] - times[i - 1]) / 1e9)
-            reason = f"gap of {gap:.2f} s"
-        k = crossed
-        if reason:
-            segments.append(Segment(len(segments) + 1, start, i, state_before(times[start]), reason))
-            start = i
-    segments.append(Segment(len(segments) + 1, start, len(steps), state_before(times[start]), "end of log"))
-    return segments
-
-
-def run_metrics(steps: Sequence[TrackerStep]) -> Metrics | None:
-    return dict(tracking_metrics(steps)) if steps else None
+    def t_rel_s(self, log_time_ns: int) -> float:
+        """A log time on the review's axis: seconds since the run's first record."""
+        return (log_time_ns - (self.first_log_time_ns or log_time_ns)) / 1e9
 
 
 @dataclass
@@ -307,45 +184,354 @@ class Review:
     segments: list[Segment]
     metrics: Metrics | None
     segment_metrics: list[Metrics]
+    gaps: list[Gap] = field(default_factory=list)
+    plot_data: PlotData | None = None
     plots: list[Path] = field(default_factory=list)
     csv_files: list[Path] = field(default_factory=list)
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_DAMAGED if self.run.missing() else EXIT_OK
+
+
+# --- metrics over pieces -------------------------------------------------------------------
+
+def _add_without_change(accumulator: MetricsAccumulator, step: TrackerStep) -> None:
+    """Add a step whose change from the step before is unknown (steps are missing in between): its
+    per-step change is left out of the maxima."""
+    kept = (accumulator.max_dv, accumulator.max_dw, accumulator.peak_accel, accumulator.peak_ang_accel)
+    accumulator.add(step)
+    accumulator.max_dv, accumulator.max_dw, accumulator.peak_accel, accumulator.peak_ang_accel = kept
+
+
+def _merged(pieces: Sequence[_Piece]) -> MetricsAccumulator:
+    """One accumulator for consecutive pieces (the later ones begin without a known change)."""
+    if len(pieces) == 1:
+        return pieces[0].accumulator
+    merged = MetricsAccumulator()
+    for piece in pieces:
+        a = piece.accumulator
+        if a.first is None:
+            continue
+        settled_throughout = a.settled_since is not None and a.settled_since <= a.first.t_s
+        if a.settled_since is None:
+            merged.settled_since = None
+        elif not (settled_throughout and merged.count and merged.settled_since is not None):
+            merged.settled_since = a.settled_since
+        merged.first = merged.first or a.first
+        merged.last = a.last
+        merged.count += a.count
+        merged.max_dv = max(merged.max_dv, a.max_dv)
+        merged.max_dw = max(merged.max_dw, a.max_dw)
+        merged.peak_accel = max(merged.peak_accel, a.peak_accel)
+        merged.peak_ang_accel = max(merged.peak_ang_accel, a.peak_ang_accel)
+        merged.sum_sq_cross += a.sum_sq_cross
+    return merged
+
+
+# --- the scan: one pass over the messages ------------------------------------------------------
+
+class _Scan:
+    """Consumes the run's messages in log-time order; holds only running figures and decimated series."""
+
+    def __init__(self, run: RunLog, plot: PlotData, csv_dir: Path | None) -> None:
+        self.run = run
+        self.plot = plot
+        self.pieces: list[_Piece] = []
+        self.previous: TrackerStep | None = None
+        self.previous_ns = 0
+        self.state = ""
+        self.pending_boundary = ""
+        self.dts: list[float] = []
+        self.gap_s = 0.5
+        self._csv: dict[str, Any] = {}
+        self._csv_files: list[Any] = []
+        self.csv_paths: list[Path] = []
+        if csv_dir is not None:
+            self._open_csv(csv_dir)
+
+    # CSV, written as the messages are read
+    def _open_csv(self, out_dir: Path) -> None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for name, header in (("steps.csv.part", ["piece", *STEP_COLUMNS[1:]]),
+                             ("feedback.csv", FEEDBACK_COLUMNS), ("events.csv", EVENT_COLUMNS)):
+            stream = (out_dir / name).open("w", newline="")
+            self._csv_files.append(stream)
+            writer = csv.writer(stream)
+            writer.writerow(header)
+            self._csv[name.split(".")[0]] = writer
+            self.csv_paths.append(out_dir / name)
+
+    def close_csv(self, segment_of_piece: Sequence[int]) -> list[Path]:
+        for stream in self._csv_files:
+            stream.close()
+        if not self.csv_paths:
+            return []
+        part = self.csv_paths[0]
+        final = part.with_name("steps.csv")
+        with part.open(newline="") as source, final.open("w", newline="") as target:
+            reader, writer = csv.reader(source), csv.writer(target)
+            next(reader)
+            writer.writerow(STEP_COLUMNS)
+            for row in reader:
+                writer.writerow([segment_of_piece[int(row[0])], *row[1:]])
+        part.unlink()
+        return [final, *self.csv_paths[1:]]
+
+    def feed(self, topic: str, encoding: str, log_time_ns: int, data: bytes) -> None:
+        run = self.run
+        run.topic_counts[topic] += 1
+        if topic not in REVIEWED_TOPICS or encoding != channels.MESSAGE_ENCODING:
+            return
+        try:
+            body = json.loads(data)
+            if not isinstance(body, dict):
+                raise channels.MessageDecodeError(f"{topic}: not a JSON object")
+            if run.first_log_time_ns is None and topic in TIMELINE_TOPICS:
+                run.first_log_time_ns = log_time_ns
+            self._dispatch(topic, log_time_ns, body)
+        except (ValueError, KeyError, TypeError) as exc:
+            run.malformed[topic] += 1
+            if run.malformed[topic] == 1:
+                logger.warning("malformed message on %s skipped: %s", topic, exc)
+
+    def _dispatch(self, topic: str, log_time_ns: int, body: dict[str, Any]) -> None:
+        run = self.run
+        if topic == channels.TOPIC_STEP:
+            self._step(channels.step_from_message(body), log_time_ns)
+        elif topic == channels.TOPIC_WHEEL_FEEDBACK:
+            feedback = channels.feedback_from_message(body)
+            self.plot.add_feedback(run.t_rel_s(log_time_ns), feedback)
+            if "feedback" in self._csv:
+                self._csv["feedback"].writerow([
+                    log_time_ns, feedback.measured_monotonic_s, feedback.speeds.left_radps,
+                    feedback.speeds.right_radps, "" if feedback.left_pos_rad is None else feedback.left_pos_rad,
+                    "" if feedback.right_pos_rad is None else feedback.right_pos_rad])
+        elif topic == channels.TOPIC_WHEEL_COMMAND:
+            self.plot.commands.add((run.t_rel_s(log_time_ns), float(body["v_mps"]), float(body["w_radps"]),
+                                    float(body["left_radps"]), float(body["right_radps"])))
+        elif topic in (channels.TOPIC_STATE, channels.TOPIC_FAILSAFE):
+            self._event(topic, log_time_ns, body)
+        elif topic == channels.TOPIC_RECORDER_STATS:
+            run_id = str(body.get("run_id", ""))
+            run.last_stats[run_id] = body
+            run.drop_history.append((log_time_ns, run_id, int(body.get("messages_dropped", 0))))
+        elif topic == channels.TOPIC_SUMMARY:
+            run.summaries.append(body)
+        elif topic == channels.TOPIC_LOG:
+            level = int(body.get("level", 0))
+            run.log_levels[level] += 1
+            if level >= 4:
+                run.errors_logged_count += 1
+                if len(run.errors_logged) < 20:
+                    run.errors_logged.append(str(body.get("message", "")))
+        elif topic == channels.TOPIC_PLANNED_PATH:
+            run.planned_path = channels.planned_path_from_message(body)
+            self.plot.planned_path = run.planned_path
+
+    def _event(self, topic: str, log_time_ns: int, body: dict[str, Any]) -> None:
+        run = self.run
+        order = len(run.states) + len(run.failsafes)
+        t_rel = run.t_rel_s(log_time_ns)
+        if topic == channels.TOPIC_STATE:
+            event = Event(log_time_ns, order, float(body["t_monotonic_s"]), "state", str(body["from_state"]),
+                          str(body["to_state"]), str(body.get("reason", "")))
+            run.states.append(event)
+            self.state = event.to_state
+            self.pending_boundary = "state transition"
+            self.plot.markers.append(Marker(t_rel, "state", f"{event.to_state}: {event.reason}"))
+        else:
+            event = Event(log_time_ns, order, float(body["t_monotonic_s"]), "failsafe", "", str(body["state"]),
+                          str(body["cause"]))
+            run.failsafes.append(event)
+            self.plot.markers.append(Marker(t_rel, "failsafe", event.reason))
+        if "events" in self._csv:
+            self._csv["events"].writerow([log_time_ns, f"{t_rel:.6f}", event.t_monotonic_s, event.kind,
+                                          event.from_state, event.to_state, event.reason])
+
+    def _step(self, step: TrackerStep, log_time_ns: int) -> None:
+        run = self.run
+        index = run.steps
+        previous = self.previous
+        begins = ""
+        gap: Gap | None = None
+        hole = False
+        if previous is None:
+            begins = "start"
+        elif self.pending_boundary:
+            begins = self.pending_boundary
+        elif step.t_s < previous.t_s:
+            begins = "tracking restarted"
+        else:
+            jump_s = max(step.t_s - previous.t_s, (log_time_ns - self.previous_ns) / 1e9)
+            missing_s = jump_s - step.dt_s if step.dt_s > 0 else 0.0
+            if jump_s > self.gap_s:
+                begins = "gap"
+                gap = Gap(index - 1, self.previous_ns, log_time_ns, jump_s)
+            elif step.dt_s > 0 and missing_s > 0.5 * step.dt_s:
+                hole = True
+                run.holes.append(Gap(index - 1, self.previous_ns, log_time_ns, missing_s))
+        self.pending_boundary = ""
+        if begins:
+            if self.pieces:
+                self.pieces[-1].stop = index
+            piece = _Piece(index, index + 1, self.state, begins, gap=gap, t_rel_s=run.t_rel_s(log_time_ns))
+            self.pieces.append(piece)
+            if begins == "gap":
+                _add_without_change(piece.accumulator, step)
+            else:
+                piece.accumulator.add(step)
+        else:
+            piece = self.pieces[-1]
+            if hole:
+                _add_without_change(piece.accumulator, step)
+            else:
+                piece.accumulator.add(step)
+        piece.stop = index + 1
+        if step.dt_s > 0 and len(self.dts) < 201:
+            self.dts.append(step.dt_s)
+            self.gap_s = max(0.5, 10.0 * statistics.median(self.dts))
+        self.plot.add_step(run.t_rel_s(log_time_ns), step)
+        if "steps" in self._csv:
+            self._csv["steps"].writerow(_step_row(len(self.pieces) - 1, log_time_ns, step))
+        self.previous, self.previous_ns = step, log_time_ns
+        run.steps += 1
+
+
+#: The topics the review decodes; the others (poses, transforms, raw traffic) are only counted.
+REVIEWED_TOPICS = frozenset({
+    channels.TOPIC_STEP, channels.TOPIC_WHEEL_FEEDBACK, channels.TOPIC_WHEEL_COMMAND, channels.TOPIC_STATE,
+    channels.TOPIC_FAILSAFE, channels.TOPIC_RECORDER_STATS, channels.TOPIC_SUMMARY, channels.TOPIC_LOG,
+    channels.TOPIC_PLANNED_PATH,
+})
+#: The first of these sets t = 0 of the review's time axis.
+TIMELINE_TOPICS = frozenset({
+    channels.TOPIC_STEP, channels.TOPIC_WHEEL_FEEDBACK, channels.TOPIC_WHEEL_COMMAND, channels.TOPIC_STATE,
+    channels.TOPIC_FAILSAFE, channels.TOPIC_PLANNED_PATH,
+})
+
+
+def _explain(gap: Gap, run: RunLog) -> str:
+    """Why steps are missing across a gap: the recorder dropped messages meanwhile, or a damaged
+    chunk held that time; "" when neither."""
+    for damage in run.damage():
+        if damage.start_ns is not None and damage.end_ns is not None and \
+                damage.start_ns <= gap.to_ns and damage.end_ns >= gap.from_ns:
+            return "damaged"
+    before: dict[str, int] = {}
+    for time_ns, run_id, dropped in run.drop_history:
+        if time_ns <= gap.from_ns:
+            before[run_id] = dropped
+        elif dropped > before.get(run_id, 0):
+            return "dropped"
+        elif time_ns > gap.to_ns + 2_000_000_000:  # stats come at least once a second
+            break
+    return ""
+
+
+def _segments(scan: _Scan) -> tuple[list[Segment], list[list[_Piece]], list[Gap], list[int]]:
+    """Pieces joined into segments: a gap explained by dropped or damaged data is a hole, not a boundary."""
+    run = scan.run
+    groups: list[list[_Piece]] = []
+    gaps: list[Gap] = []
+    ends: list[str] = []
+    for piece in scan.pieces:
+        if piece.gap is not None:
+            explained = _explain(piece.gap, run)
+            gap = Gap(piece.gap.after_step, piece.gap.from_ns, piece.gap.to_ns, piece.gap.missing_s, explained)
+            gaps.append(gap)
+            if explained and groups:
+                groups[-1].append(piece)
+                continue
+            if groups:
+                ends.append(f"gap of {gap.missing_s:.2f} s")
+        elif groups:
+            ends.append(piece.begins)
+        groups.append([piece])
+    if groups:
+        ends.append("end of log")
+    segments = [Segment(n + 1, group[0].start, group[-1].stop, group[0].state, end)
+                for n, (group, end) in enumerate(zip(groups, ends, strict=True))]
+    segment_of_piece = [n + 1 for n, group in enumerate(groups) for _ in group]
+    return segments, groups, gaps, segment_of_piece
+
+
+# --- the review ------------------------------------------------------------------------------
+
+def _open_run(paths: Sequence[Path]) -> RunLog:
+    try:
+        files = expand_paths(paths)
+    except LogReadError as exc:
+        raise ReviewError(str(exc)) from exc
+    if not files:
+        raise ReviewError("no log files given")
+    try:
+        infos = [probe(path) for path in files]
+    except LogReadError as exc:
+        raise ReviewError(str(exc)) from exc
+    ordered, skipped = one_per_run_file(infos)
+    run = RunLog(files=[i.path for i in ordered], infos=ordered,
+                 incomplete_files=[i.path for i in ordered if not i.complete],
+                 duplicates=[(a.path, b.path) for a, b in skipped])
+    for skipped_info, kept in skipped:
+        logger.warning("%s and %s are the same file of run %s: reading %s only", skipped_info.path, kept.path,
+                       kept.run_id, kept.path)
+    for info in ordered:
+        for name, record in info.metadata.items():
+            run.metadata.setdefault(name, record)
+    return run
+
+
+def _wheel_geometry(metadata: dict[str, dict[str, str]]) -> tuple[float | None, float | None]:
+    """R and D_w as the run recorded them (``neurotrack.config``), to turn wheel speeds into v and w."""
+    config = metadata.get(channels.METADATA_CONFIG, {})
+    try:
+        return float(config["wheel_radius_m"]), float(config["track_width_m"])
+    except (KeyError, ValueError):
+        pass
+    with contextlib.suppress(yaml.YAMLError, AttributeError, KeyError, TypeError, ValueError):
+        rover = yaml.safe_load(config.get("yaml", "")).get("rover", {})
+        return float(rover["wheel_radius_m"]), float(rover["track_width_m"])
+    return None, None
 
 
 def review(paths: Sequence[Path], *, out_dir: Path | None = None, write_plots: bool = True,
            write_csv: bool = False) -> Review:
-    """Load, split, measure; write plots and CSV into ``out_dir`` (default: a
+    """Read the run once, streaming; write plots and CSV into ``out_dir`` (default: a
     ``<first file>.review`` directory beside the first file)."""
-    run = load_run(paths)
-    segments = split_segments(run)
-    result = Review(
-        run=run,
-        segments=segments,
-        metrics=run_metrics(run.steps),
-        segment_metrics=[dict(tracking_metrics(run.steps[s.start:s.stop])) for s in segments],
-    )
-    if not (write_plots or write_csv):
-        return result
+    run = _open_run(paths)
     target = out_dir if out_dir is not None else run.files[0].with_name(run.files[0].stem + ".review")
+    wheel_radius_m, track_width_m = _wheel_geometry(run.metadata)
+    plot = PlotData(run.files[0].stem, wheel_radius_m=wheel_radius_m, track_width_m=track_width_m)
+    scan = _Scan(run, plot, target if write_csv else None)
+    try:
+        for info in run.infos:
+            if not info.complete:
+                logger.warning("%s is incomplete (the writer did not finish it): reviewing its complete "
+                               "records", info.path)
+            for message in read_messages(info):
+                scan.feed(*message)
+    except LogReadError as exc:
+        raise ReviewError(str(exc)) from exc
+    finally:
+        segments, groups, gaps, segment_of_piece = _segments(scan)
+        csv_files = scan.close_csv(segment_of_piece)
+    segment_metrics = [dict(_merged(group).metrics()) for group in groups]
+    metrics = dict(_merged(scan.pieces).metrics()) if scan.pieces else None
+    for segment, group in zip(segments[1:], groups[1:], strict=True):
+        plot.markers.append(Marker(group[0].t_rel_s, "segment", f"segment {segment.index}"))
+    result = Review(run=run, segments=segments, metrics=metrics, segment_metrics=segment_metrics, gaps=gaps,
+                    plot_data=plot, csv_files=csv_files)
     if write_plots and run.steps:
-        from service.recording.plots import plot_run  # matplotlib loads only when plots are asked for
+        from service.recording.plots import write_plots as write_pngs  # matplotlib loads only when asked for
 
-        title = run.files[0].stem
-        if len(segments) == 1:
-            result.plots = plot_run(run.steps, target, title=title, feedback=run.feedback)
-        else:
-            for segment in segments:
-                steps = run.steps[segment.start:segment.stop]
-                result.plots += plot_run(steps, target, title=f"{title} segment {segment.index}",
-                                         feedback=_feedback_for(run, segment),
-                                         prefix=f"segment{segment.index:02d}-")
-    if write_csv:
-        result.csv_files = write_csv_files(run, segments, target)
+        result.plots = write_pngs(plot, target)
     return result
 
 
-def _feedback_for(run: RunLog, segment: Segment) -> list[WheelFeedback]:
-    first, last = run.step_log_times_ns[segment.start], run.step_log_times_ns[segment.stop - 1]
-    return [fb for fb, t in zip(run.feedback, run.feedback_log_times_ns, strict=True) if first <= t <= last]
+def load_run(paths: Sequence[Path]) -> RunLog:
+    """Read the run (see :func:`review`) without writing anything; returns what was read."""
+    return review(paths, write_plots=False).run
 
 
 # --- CSV -----------------------------------------------------------------------------------
@@ -356,6 +542,9 @@ STEP_COLUMNS = [
     "v_s_mps", "beta_rad", "v_c_raw_mps", "w_c_raw_radps", "v_c_mps", "w_c_radps", "limited_by",
     "wheel_left_radps", "wheel_right_radps", "finished", "controller",
 ]
+FEEDBACK_COLUMNS = ["log_time_ns", "measured_monotonic_s", "left_radps", "right_radps", "left_pos_rad",
+                    "right_pos_rad"]
+EVENT_COLUMNS = ["log_time_ns", "t_rel_s", "t_monotonic_s", "kind", "from_state", "to_state", "reason_or_cause"]
 
 
 def _step_row(segment: int, log_time_ns: int, s: TrackerStep) -> list[object]:
@@ -366,42 +555,6 @@ def _step_row(segment: int, log_time_ns: int, s: TrackerStep) -> list[object]:
         "" if s.beta_rad is None else s.beta_rad, s.v_c_raw_mps, s.w_c_raw_radps, s.v_c_mps, s.w_c_radps,
         "|".join(s.limited_by), s.wheels.left_radps, s.wheels.right_radps, int(s.finished), s.controller,
     ]
-
-
-def write_csv_files(run: RunLog, segments: Sequence[Segment], out_dir: Path) -> list[Path]:
-    """``steps.csv``, ``feedback.csv`` and ``events.csv`` (state transitions and failsafes)."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written: list[Path] = []
-    segment_of = [0] * len(run.steps)
-    for segment in segments:
-        for i in range(segment.start, segment.stop):
-            segment_of[i] = segment.index
-    path = out_dir / "steps.csv"
-    with path.open("w", newline="") as stream:
-        out = csv.writer(stream)
-        out.writerow(STEP_COLUMNS)
-        for i, (step, t_ns) in enumerate(zip(run.steps, run.step_log_times_ns, strict=True)):
-            out.writerow(_step_row(segment_of[i], t_ns, step))
-    written.append(path)
-    path = out_dir / "feedback.csv"
-    with path.open("w", newline="") as stream:
-        out = csv.writer(stream)
-        out.writerow(["log_time_ns", "measured_monotonic_s", "left_radps", "right_radps", "left_pos_rad",
-                      "right_pos_rad"])
-        for fb, t_ns in zip(run.feedback, run.feedback_log_times_ns, strict=True):
-            out.writerow([t_ns, fb.measured_monotonic_s, fb.speeds.left_radps, fb.speeds.right_radps,
-                          "" if fb.left_pos_rad is None else fb.left_pos_rad,
-                          "" if fb.right_pos_rad is None else fb.right_pos_rad])
-    written.append(path)
-    path = out_dir / "events.csv"
-    with path.open("w", newline="") as stream:
-        out = csv.writer(stream)
-        out.writerow(["log_time_ns", "t_monotonic_s", "kind", "from_state", "to_state", "reason_or_cause"])
-        for event in sorted(run.states + run.failsafes, key=lambda e: (e.log_time_ns, e.order)):
-            out.writerow([event.log_time_ns, event.t_monotonic_s, event.kind, event.from_state, event.to_state,
-                          event.reason])
-    written.append(path)
-    return written
 
 
 # --- printing ------------------------------------------------------------------------------
@@ -443,20 +596,54 @@ def _flatten(tree: dict[Any, Any], indent: str, prefix: str = "") -> Iterator[st
             yield f"{indent}{name}: {value}"
 
 
+def _what_is_missing(result: Review) -> list[str]:
+    """The lines at the top of a review: damage, missing data, drops and the gaps they left."""
+    run = result.run
+    lines: list[str] = []
+    for damage in run.damage():
+        lines.append(f"DAMAGED: {damage.describe()}")
+    missing = run.missing()
+    if missing:
+        per_topic = ", ".join(f"{topic} {n}" for topic, n in sorted(missing.items()))
+        lines.append(f"DATA MISSING: {missing.total()} message(s) that the files' statistics promise could not "
+                     f"be read ({per_topic}); the figures below are of what was read")
+    dropped = run.dropped_messages()
+    if dropped is None:
+        lines.append("recorder: no /recorder/stats in the log (dropped count unknown)")
+    elif dropped:
+        lines.append(f"DROPPED: the recorder dropped {dropped} message(s) during the run (its queue was full or "
+                     "the disk failed): the log is not every record")
+    else:
+        lines.append("recorder: 0 message(s) dropped")
+    holes = [*run.holes, *(g for g in result.gaps if g.explained_by)]
+    if holes:
+        missing_s = sum(g.missing_s for g in holes)
+        lines.append(f"holes in /tracker/step: {len(holes)} ({missing_s:.2f} s of steps missing; not new "
+                     "segments, and the command's change across them is not counted)")
+    return lines
+
+
 def print_review(result: Review, out: IO[str]) -> None:
     run = result.run
     w = out.write
     w(f"log: {len(run.files)} file(s)\n")
-    for path in run.files:
-        w(f"  {path}{'  (incomplete: read up to the damage)' if path in run.incomplete_files else ''}\n")
-    info = run.metadata.get(channels.METADATA_RUN, {})
-    if info:
-        w(f"run: {info.get('run_id', '?')} started {info.get('start_time_utc', '?')} on "
-          f"{info.get('hostname', '?')} (neurotrack {info.get('version', '?')})\n")
+    for info in run.infos:
+        note = "  (incomplete: read up to the damage)" if not info.complete else ""
+        w(f"  {info.path}{note}\n")
+    for skipped, kept in run.duplicates:
+        w(f"  {skipped}: the same file of the same run as {kept.name}; read once, from {kept.name}\n")
+    for line in _what_is_missing(result):
+        w(line + "\n")
+    run_info = run.metadata.get(channels.METADATA_RUN, {})
+    if run_info:
+        w(f"run: {run_info.get('run_id', '?')} started {run_info.get('start_time_utc', '?')} on "
+          f"{run_info.get('hostname', '?')} (neurotrack {run_info.get('version', '?')})\n")
     recovery = run.metadata.get(channels.METADATA_RECOVERY)
     if recovery:
         w(f"recovered from {recovery.get('source', '?')}: {recovery.get('truncated_bytes', '?')} bytes cut "
           f"({recovery.get('damage') or 'no damage'})\n")
+    if run.first_log_time_ns is not None:
+        w(f"time axis (events and plots): t=+0 s at log time {run.first_log_time_ns} ns\n")
     w("configuration:\n")
     for line in _config_lines(run.metadata):
         w(line + "\n")
@@ -464,23 +651,26 @@ def print_review(result: Review, out: IO[str]) -> None:
     for topic, count in sorted(run.topic_counts.items()):
         bad = f" ({run.malformed[topic]} malformed)" if run.malformed.get(topic) else ""
         w(f"  {topic}: {count}{bad}\n")
-    dropped = run.dropped_messages()
-    if dropped is None:
-        w("recorder: no /recorder/stats in the log (dropped count unknown)\n")
-    else:
-        w(f"recorder: {dropped} message(s) dropped\n")
+    if run.planned_path:
+        w(f"planned path: {len(run.planned_path)} points (local_ned)\n")
     if run.errors_logged:
-        w(f"errors logged: {len(run.errors_logged)} (first: {run.errors_logged[0]})\n")
+        w(f"errors logged: {run.errors_logged_count} (first: {run.errors_logged[0]})\n")
     w(f"state transitions: {len(run.states)}\n")
     for event in run.states:
-        w(f"  t={event.t_monotonic_s:.3f} s  {event.from_state} -> {event.to_state}  {event.reason}\n")
+        w(f"  t=+{run.t_rel_s(event.log_time_ns):.3f} s (monotonic {event.t_monotonic_s:.3f})  "
+          f"{event.from_state} -> {event.to_state}  {event.reason}\n")
     w(f"failsafe events: {len(run.failsafes)}\n")
     for event in run.failsafes:
-        w(f"  t={event.t_monotonic_s:.3f} s  cause: {event.reason}  -> {event.to_state}\n")
+        w(f"  t=+{run.t_rel_s(event.log_time_ns):.3f} s (monotonic {event.t_monotonic_s:.3f})  "
+          f"cause: {event.reason}  -> {event.to_state}\n")
+    unexplained = [g for g in result.gaps if not g.explained_by]
+    for gap in unexplained:
+        w(f"gap in /tracker/step at t=+{run.t_rel_s(gap.from_ns):.3f} s: {gap.missing_s:.2f} s without steps "
+          "(no drops or damage explain it: a new segment)\n")
     if result.metrics is None:
         w("tracking: no /tracker/step in the log\n")
     else:
-        w(f"tracking metrics (run, {len(run.steps)} steps):\n")
+        w(f"tracking metrics (run, {run.steps} steps):\n")
         for key, value in result.metrics.items():
             w(f"  {key}: {_format_value(value)}\n")
         if len(result.segments) > 1:
@@ -498,6 +688,8 @@ def print_review(result: Review, out: IO[str]) -> None:
         w(f"plots: {len(result.plots)} in {result.plots[0].parent}\n")
     for path in result.csv_files:
         w(f"csv: {path}\n")
+    if result.exit_code == EXIT_DAMAGED:
+        w(f"review incomplete: data missing (exit code {EXIT_DAMAGED})\n")
 
 
 def review_json(result: Review) -> dict[str, Any]:
@@ -505,12 +697,22 @@ def review_json(result: Review) -> dict[str, Any]:
     return {
         "files": [str(p) for p in run.files],
         "incomplete_files": [str(p) for p in run.incomplete_files],
+        "duplicates": [{"skipped": str(a), "read": str(b)} for a, b in run.duplicates],
+        "damage": [{"file": str(d.path), "offset": d.offset, "length_bytes": d.length_bytes, "reason": d.reason,
+                    "start_ns": d.start_ns, "end_ns": d.end_ns,
+                    "messages_lost": None if d.lost is None else dict(d.lost)} for d in run.damage()],
+        "missing_messages": dict(run.missing()),
         "metadata": run.metadata,
         "messages": dict(run.topic_counts),
         "malformed": dict(run.malformed),
         "dropped_messages": run.dropped_messages(),
-        "state_transitions": [_event_json(e) for e in run.states],
-        "failsafes": [_event_json(e) for e in run.failsafes],
+        "holes": len(run.holes) + sum(1 for g in result.gaps if g.explained_by),
+        "gaps": [{"from_ns": g.from_ns, "to_ns": g.to_ns, "missing_s": g.missing_s, "explained_by": g.explained_by}
+                 for g in result.gaps],
+        "first_log_time_ns": run.first_log_time_ns,
+        "planned_path": run.planned_path,
+        "state_transitions": [_event_json(e, run) for e in run.states],
+        "failsafes": [_event_json(e, run) for e in run.failsafes],
         "metrics": result.metrics,
         "segments": [
             {"index": s.index, "first_step": s.start, "last_step": s.stop - 1, "state": s.state,
@@ -520,39 +722,44 @@ def review_json(result: Review) -> dict[str, Any]:
         "recorded_summaries": run.summaries,
         "plots": [str(p) for p in result.plots],
         "csv": [str(p) for p in result.csv_files],
+        "exit_code": result.exit_code,
     }
 
 
-def _event_json(event: Event) -> dict[str, Any]:
+def _event_json(event: Event, run: RunLog) -> dict[str, Any]:
+    base = {"log_time_ns": event.log_time_ns, "t_rel_s": run.t_rel_s(event.log_time_ns),
+            "t_monotonic_s": event.t_monotonic_s}
     if event.kind == "failsafe":
-        return {"log_time_ns": event.log_time_ns, "t_monotonic_s": event.t_monotonic_s, "cause": event.reason,
-                "state": event.to_state}
-    return {"log_time_ns": event.log_time_ns, "t_monotonic_s": event.t_monotonic_s,
-            "from_state": event.from_state, "to_state": event.to_state, "reason": event.reason}
+        return {**base, "cause": event.reason, "state": event.to_state}
+    return {**base, "from_state": event.from_state, "to_state": event.to_state, "reason": event.reason}
 
 
 # --- the CLI verb --------------------------------------------------------------------------
 
 def main_review(argv_paths: list[Path], *, out_dir: Path | None, csv: bool, json_out: bool,
                 plots: bool = True, stdout: IO[str] | None = None, stderr: IO[str] | None = None) -> int:
-    """Review the logs; print to ``stdout``. Exit code 0, or 2 when a log cannot be read
-    (the message, on ``stderr``, names the file)."""
+    """Review the logs; print to ``stdout``. Exit code 0; :data:`EXIT_UNREADABLE` when a log cannot
+    be read (the message, on ``stderr``, names the file); :data:`EXIT_DAMAGED` when messages the
+    files' statistics promise could not be read (the review says which, and where)."""
     out = stdout if stdout is not None else sys.stdout
     err = stderr if stderr is not None else sys.stderr
     try:
         result = review(argv_paths, out_dir=out_dir, write_plots=plots, write_csv=csv)
     except ReviewError as exc:
         err.write(f"neurotrack review: {exc}\n")
-        return 2
+        return EXIT_UNREADABLE
     except OSError as exc:
         err.write(f"neurotrack review: {exc.filename or ''}: {exc.strerror}\n")
-        return 2
+        return EXIT_UNREADABLE
     if json_out:
         json.dump(review_json(result), out, indent=2, default=str)
         out.write("\n")
     else:
         print_review(result, out)
-    return 0
+    if result.exit_code != EXIT_OK:
+        err.write(f"neurotrack review: {result.run.missing().total()} message(s) the files promise are missing "
+                  "(damaged chunks listed in the review)\n")
+    return result.exit_code
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
