@@ -53,7 +53,7 @@ def cmd_scenario(args: argparse.Namespace) -> int:
             recorder = stack.enter_context(Recorder(
                 # Lock step: no real time is at stake, so a full queue waits for the writer, never drops.
                 args.mcap, run_prefix=f"scenario-{config.name}", backpressure=True,
-                metadata={"neurotrack.config": {"yaml": path.read_text(), "source": str(path)}}))
+                metadata={"neurotrack.config": config_metadata(path.read_text(), str(path), config.rover)}))
             start_ns = time.time_ns()  # log times follow the simulated clock, so the log plays back at pace
             write_step = recorder.write_step
 
@@ -106,6 +106,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     source = str(args.config) if args.config else "(embedded default: the simulated rover)"
     if args.no_record:
         config = config.model_copy(update={"recorder": config.recorder.model_copy(update={"enabled": False})})
+    if args.no_live or args.live:
+        config = _with_live_address(config, None if args.no_live else args.live)
     from drivers.interfaces import DriverInitError
     from service.runtime import EXIT_STARTUP
 
@@ -115,6 +117,20 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"neurotrack: cannot start: {exc}", file=sys.stderr)
         return EXIT_STARTUP
     return int(summary.exit_code)
+
+
+def _with_live_address(config: DaemonConfig, address: str | None) -> DaemonConfig:
+    """The config with the live view off (``address`` None) or on ``HOST:PORT``."""
+    from service.config import LiveViewConfig, parse_model
+
+    if address is None:
+        return config.model_copy(update={"live": config.live.model_copy(update={"enabled": False})})
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise ConfigError(f"--live {address!r}: expected HOST:PORT, e.g. 127.0.0.1:8765")
+    live = parse_model(LiveViewConfig, {**config.live.model_dump(), "enabled": True, "host": host.strip("[]"),
+                                        "port": int(port)}, "--live")
+    return config.model_copy(update={"live": live})
 
 
 async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, source: str, *,
@@ -143,7 +159,7 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
                                 rotate_max_duration_s=rec.rotate_max_duration_s,
                                 flush_interval_s=rec.flush_interval_s, fsync_interval_s=rec.fsync_interval_s,
                                 queue_max_messages=rec.queue_max_messages, compression=rec.compression,
-                                metadata={"neurotrack.config": {"yaml": config_text, "source": source}})
+                                metadata={"neurotrack.config": config_metadata(config_text, source, config.rover)})
             try:
                 await stack.enter_async_context(recorder)
             except RecorderError as exc:
@@ -155,7 +171,20 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
                 handler = recorder.log_handler()
                 logging.getLogger().addHandler(handler)
                 stack.callback(logging.getLogger().removeHandler, handler)
-        assembly = assemble(config, base_dir, tap=recorder.tap if recorder else None)
+        live = None
+        if config.live.enabled:
+            from service.recording.live import LiveView, LiveViewError
+
+            lv = config.live
+            live = LiveView(lv.host, lv.port, queue_max_messages=lv.queue_max_messages,
+                            client_backlog_messages=lv.client_backlog_messages)
+            try:
+                await stack.enter_async_context(live)
+            except LiveViewError as exc:
+                log.error("%s; running without it", exc)
+                live = None
+        taps = [sink.tap for sink in (recorder, live) if sink is not None]
+        assembly = assemble(config, base_dir, tap=fan_out(taps))
         background = []
         if config.sim.enabled:
             simulator = await stack.enter_async_context(embedded_simulator(config, base_dir, sim_faults))
@@ -163,7 +192,7 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
         for link in assembly.links:
             await stack.enter_async_context(link)
             background.append(link.run())
-        sinks = [sink for sink in (recorder, observer) if sink is not None]
+        sinks = [sink for sink in (recorder, live, observer) if sink is not None]
         telemetry = TeeTelemetry(*sinks)
         loop = ControlLoop(config, assembly.pose_source, assembly.actuator,
                            recording_planned_path(assembly.reference_factory, telemetry),
@@ -185,6 +214,26 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
                                         **(summary.metrics or {})})
     _print_run_summary(summary, counters, recorder)
     return summary
+
+
+def config_metadata(text: str, source: str, rover: Any) -> dict[str, str]:
+    """The ``neurotrack.config`` record: the config as given, and the wheel geometry the review needs."""
+    return {"yaml": text, "source": source, "wheel_radius_m": repr(rover.wheel_radius_m),
+            "track_width_m": repr(rover.track_width_m)}
+
+
+def fan_out(taps: list[Any]) -> Any:
+    """One raw-traffic tap feeding several (None for none)."""
+    if not taps:
+        return None
+    if len(taps) == 1:
+        return taps[0]
+
+    def tap(topic: str, message: dict[str, Any]) -> None:
+        for each in taps:
+            each(topic, message)
+
+    return tap
 
 
 def recording_planned_path(factory: Any, telemetry: Any) -> Any:
@@ -293,6 +342,10 @@ def build_parser() -> argparse.ArgumentParser:
     run = verbs.add_parser("run", help="the daemon (default: the embedded simulated rover demo)")
     run.add_argument("--config", type=Path, default=None, help="a daemon YAML config (default: the embedded demo)")
     run.add_argument("--no-record", action="store_true", help="do not record to MCAP")
+    run.add_argument("--no-live", action="store_true", help="do not serve the live view (Foxglove WebSocket)")
+    run.add_argument("--live", metavar="HOST:PORT", default=None,
+                     help="serve the live view on this address (default: the config's live.host and live.port, "
+                          "127.0.0.1:8765)")
     run.set_defaults(func=cmd_run)
 
     # `sim` takes the simulator module's own options; main() hands them over unparsed.

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from service.tracking.control import (
     BacksteppingController,
@@ -446,6 +446,39 @@ class RecorderConfig(Model):
                                 "controlling without a log (False).")
 
 
+class LiveViewConfig(Model):
+    """The live view: the run's channels over a Foxglove WebSocket (see service/recording/live.py), to watch
+    a run from the Foxglove app (Open connection, Foxglove WebSocket, ws://HOST:PORT) with the shipped layout."""
+
+    enabled: bool = Field(True, description="Serve the live view while the daemon runs. If the address cannot be "
+                          "bound (port in use), the daemon logs an error and runs without it.")
+    host: str = Field("127.0.0.1", description="Address to listen on. The server has no authentication: anything "
+                      "but loopback (127.0.0.1) shows the run to that whole network; for a laptop next to the "
+                      "rover prefer an SSH tunnel (ssh -L 8765:127.0.0.1:8765 rover).")
+    port: Annotated[int, Field(ge=0, le=65535)] = Field(8765, description="TCP port (Foxglove's default 8765; 0: "
+                                                        "any free port, logged at start).")
+    queue_max_messages: Annotated[int, Field(gt=0)] = Field(8192, description="Records waiting for the publisher "
+                                                             "thread; beyond this they are dropped (and counted) "
+                                                             "rather than delay the control loop.")
+    client_backlog_messages: Annotated[int, Field(gt=0)] = Field(1024, description="Messages queued per client; a "
+                                                                  "client slower than the stream loses its oldest "
+                                                                  "ones, and never slows the rover.")
+
+    @field_validator("host")
+    @classmethod
+    def _an_address(cls, value: str) -> str:
+        import ipaddress
+
+        if value == "localhost":
+            return value
+        try:
+            ipaddress.ip_address(value)
+        except ValueError:
+            raise ValueError(f"{value!r} is not an IP address (e.g. 127.0.0.1, or 0.0.0.0 for every interface)") \
+                from None
+        return value
+
+
 class SimConfig(Model):
     """The simulated rover run inside the daemon's process (the embedded demo)."""
 
@@ -480,6 +513,7 @@ class DaemonConfig(Model):
     mavlink: MavlinkConfig = MavlinkConfig()
     failsafe: FailsafeConfig = FailsafeConfig()
     recorder: RecorderConfig = RecorderConfig()
+    live: LiveViewConfig = LiveViewConfig()
     sim: SimConfig = Field(SimConfig(), description="Off in every config file unless set; on only in the "
                            "embedded default (neurotrack run without --config).")
 

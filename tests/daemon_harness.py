@@ -44,6 +44,7 @@ def straight_config(**overrides: Any) -> dict[str, Any]:
     base: dict[str, Any] = {
         "control": {"path": {"kind": "waypoints", "points": [[0.0, 0.0], [3.0, 0.0]], "v0_mps": 0.8}},
         "recorder": {"enabled": False},
+        "live": {"enabled": False},  # tests/test_live.py serves it on a port of its own
         "sim": {"enabled": True},
         "failsafe": {"startup_timeout_s": 10.0},
     }

@@ -41,6 +41,7 @@ def daemon_config(port: int, **overrides: Any) -> DaemonConfig:
         "mavlink": {"endpoint": f"tcp:127.0.0.1:{port}", "set_guided_and_arm": True, "stream_rate_hz": 20},
         "failsafe": {"startup_timeout_s": 30, "pose_stale_s": 0.5},
         "recorder": {"enabled": False},
+        "live": {"enabled": False},  # tests/test_live.py serves it on a port of its own
     }
     return parse_model(DaemonConfig, merge(data, overrides), "test config")
 
