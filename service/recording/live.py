@@ -11,9 +11,10 @@ Off the control loop, like the recorder: ``write*`` only put records on a
 bounded queue (never block, never raise; a full queue drops and counts). A
 publisher thread encodes them and hands them to the server, and only for the
 channels some client subscribed to, so with no client connected the cost is a
-queue put. The server keeps at most ``client_backlog_messages`` per client and
-drops a slow client's oldest messages: a slow or stuck laptop never holds the
-rover up. The fixed ``map -> local_ned`` transform and the planned path are
+queue put; it gives the GIL up after every message, so the event loop never
+waits the interpreter's 5 ms switch interval for it. The server keeps at
+most ``client_backlog_messages`` per client and drops a slow client's oldest
+messages: a slow or stuck laptop never holds the rover up. The fixed ``map -> local_ned`` transform and the planned path are
 sent again every second, so a client that connects late still has them.
 
 The server binds to ``127.0.0.1`` unless configured otherwise; it has no
@@ -197,6 +198,9 @@ class LiveView:
                 self._latched[name] = (data, log_time_ns)
             channel.log(data, log_time=log_time_ns)
             self.sent += 1
+            # Hand the GIL over after each message: the event loop waking for its next cycle gets it
+            # now rather than after the interpreter's switch interval (5 ms).
+            time.sleep(0)
 
     def _send_latched(self) -> None:
         now_ns = time.time_ns()
