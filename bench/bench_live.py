@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import itertools
 import json
 import logging
 import socket
@@ -117,7 +118,7 @@ def phase(clients: int | None, seconds: float, logs: Path, channel: str) -> dict
         received = json.loads(out.strip().splitlines()[-1])
     period_s = 1.0 / config.control.rate_hz
     times = observer.times_s[50:]  # past the start
-    errors = sorted(abs((b - a) - period_s) for a, b in zip(times, times[1:], strict=False))
+    errors = sorted(abs((b - a) - period_s) for a, b in itertools.pairwise(times))
     return {
         "clients": clients, "cycles": len(errors), "overruns": summary.overruns,
         "p50_ms": 1e3 * statistics.median(errors), "p99_ms": 1e3 * errors[int(0.99 * (len(errors) - 1))],

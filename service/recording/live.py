@@ -14,8 +14,9 @@ channels some client subscribed to, so with no client connected the cost is a
 queue put; it gives the GIL up after every message, so the event loop never
 waits the interpreter's 5 ms switch interval for it. The server keeps at
 most ``client_backlog_messages`` per client and drops a slow client's oldest
-messages: a slow or stuck laptop never holds the rover up. The fixed ``map -> local_ned`` transform and the planned path are
-sent again every second, so a client that connects late still has them.
+messages: a slow or stuck laptop never holds the rover up. The fixed
+``map -> local_ned`` transform and the planned path are sent again every
+second, so a client that connects late still has them.
 
 The server binds to ``127.0.0.1`` unless configured otherwise; it has no
 authentication, so an address other than loopback shows the run to anyone on
