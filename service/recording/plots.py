@@ -167,6 +167,8 @@ def _new_figure(size: tuple[float, float]) -> Figure:
     return figure
 
 
+#: Marker labels are cut to this many characters (the review prints the whole cause).
+_LABEL_CHARS = 60
 _MARKER_STYLE = {"state": ("tab:green", "--"), "failsafe": ("tab:red", "-"), "segment": ("tab:gray", ":")}
 
 
@@ -179,8 +181,11 @@ def _decorate(axes_list: Sequence[object], data: PlotData, *, label_markers: boo
             color, style = _MARKER_STYLE.get(marker.kind, ("black", "--"))
             axes.axvline(marker.t_s, color=color, linestyle=style, linewidth=1.0)  # type: ignore[attr-defined]
             if n == 0 and label_markers and marker.kind != "segment":
-                axes.annotate(marker.label, (marker.t_s, 1.0), xycoords=("data", "axes fraction"),  # type: ignore[attr-defined]
-                              rotation=90, va="top", ha="right", fontsize=7, color=color)
+                label = marker.label if len(marker.label) <= _LABEL_CHARS else marker.label[:_LABEL_CHARS - 1] + "…"
+                text = axes.annotate(label, (marker.t_s, 0.98), xycoords=("data", "axes fraction"),  # type: ignore[attr-defined]
+                                     rotation=90, va="top", ha="right", fontsize=6, color=color,
+                                     annotation_clip=False)
+                text.set_in_layout(False)  # a long cause must not squeeze the plot
     if data.limits and axes_list:
         names = sorted({name for _, _, joined in data.limits for name in joined.split("|")})
         axes_list[0].plot([], [], color="tab:orange", alpha=0.3, linewidth=8,  # type: ignore[attr-defined]
@@ -208,7 +213,9 @@ def path_figure(data: PlotData | Sequence[TrackerStep], title: str | None = None
         if marker.kind == "failsafe" and len(s["t"]):
             i = min(int(np.searchsorted(s["t"], marker.t_s)), len(s["t"]) - 1)
             axes.plot(s["y"][i], s["x"][i], "*", color="tab:red", markersize=14)
-            axes.annotate(f"failsafe: {marker.label}", (s["y"][i], s["x"][i]), fontsize=7, color="tab:red")
+            label = f"failsafe: {marker.label}"
+            label = label if len(label) <= _LABEL_CHARS else label[:_LABEL_CHARS - 1] + "…"
+            axes.annotate(label, (s["y"][i], s["x"][i]), fontsize=7, color="tab:red").set_in_layout(False)
     axes.set_aspect("equal", adjustable="datalim")
     axes.set_xlabel("y, east [m]")
     axes.set_ylabel("x, north [m]")
