@@ -1,0 +1,417 @@
+"""One MAVLink connection to one vehicle: our heartbeat, command_long with retries, routing.
+
+pymavlink is used as the codec only: messages are built with the
+``ardupilotmega`` dialect's ``*_encode`` methods and ``pack()``, and every
+frame found in the byte stream is decoded with ``MAVLink.decode()``. No
+``mavutil`` blocking read runs anywhere.
+
+Everything received is counted; nothing malformed raises. Messages from
+systems or components other than the target, and messages addressed to
+someone else, are counted and never reach a subscriber.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Awaitable, Callable, Iterable, Mapping, Sequence
+from types import TracebackType
+from typing import Any, Self
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from drivers.interfaces import DriverInitError, DriverTimeoutError, Link, RawTap
+from drivers.mavlink.endpoints import parse_endpoint
+from drivers.mavlink.framing import MavlinkFramer
+from drivers.mavlink.names import TOPIC_RX, TOPIC_TX, MavMessage, MessageCallback, command_name
+from drivers.mavlink.transports import (
+    DEFAULT_MAX_TX_BUFFER_BYTES,
+    Counters,
+    SerialTransport,
+    TcpTransport,
+    Transport,
+    UdpTransport,
+)
+
+log = logging.getLogger(__name__)
+
+
+class MessageQueue:
+    """Messages of some types as they arrive, for a protocol exchange (``with`` closes it).
+
+    Holds at most ``maxsize`` messages; when full the oldest is dropped.
+    """
+
+    def __init__(self, link: MavlinkLink, msg_types: Iterable[str], maxsize: int = 256) -> None:
+        self._items: deque[tuple[MavMessage, float]] = deque(maxlen=maxsize)
+        self._arrived = asyncio.Event()
+        self._unsubscribers = [link.subscribe(msg_type, self._put) for msg_type in msg_types]
+
+    def _put(self, msg: MavMessage, t: float) -> None:
+        self._items.append((msg, t))
+        self._arrived.set()
+
+    async def get(self, timeout_s: float) -> tuple[MavMessage, float]:
+        """The oldest queued message and its receive time; raise ``TimeoutError`` if none comes."""
+        async with asyncio.timeout(timeout_s):
+            while not self._items:
+                self._arrived.clear()
+                await self._arrived.wait()
+        return self._items.popleft()
+
+    def close(self) -> None:
+        for unsubscribe in self._unsubscribers:
+            unsubscribe()
+        self._unsubscribers = []
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+
+_COUNTER_NAMES = (
+    "rx_bytes", "rx_messages", "rx_garbage_bytes", "rx_bad_crc", "rx_malformed", "rx_truncated",
+    "rx_unknown_msgid", "rx_other_system", "rx_other_component", "rx_not_for_us",
+    "tx_messages", "tx_dropped", "tx_encode_errors", "tx_no_peer",
+    "callback_errors", "tap_errors", "service_errors", "udp_errors",
+    "tcp_connects", "tcp_disconnects", "tcp_connect_failures", "serial_errors",
+)
+
+
+class MavlinkLink(Link):
+    """One MAVLink connection to one vehicle (``target_system``/``target_component``).
+
+    ``async with link:`` opens the endpoint; ``await link.run()`` sends our
+    HEARTBEAT every ``heartbeat_period_s`` as an onboard controller, keeps the
+    transport alive, and runs the services the roles registered with
+    :meth:`add_service`. ``target_component`` 0 accepts every component of
+    the target system.
+    """
+
+    name = "mavlink"
+
+    def __init__(
+        self,
+        endpoint: str,
+        source_system: int,
+        source_component: int,
+        target_system: int,
+        target_component: int,
+        tap: RawTap | None = None,
+        heartbeat_period_s: float = 1.0,
+        *,
+        max_tx_buffer_bytes: int = DEFAULT_MAX_TX_BUFFER_BYTES,
+    ) -> None:
+        for what, value, lowest in (("source_system", source_system, 1),
+                                    ("source_component", source_component, 1),
+                                    ("target_system", target_system, 1),
+                                    ("target_component", target_component, 0)):
+            if not lowest <= value <= 255:
+                raise ValueError(f"MavlinkLink: {what} must be in {lowest}..255, got {value!r}")
+        if not heartbeat_period_s > 0.0:
+            raise ValueError(f"MavlinkLink: heartbeat_period_s must be > 0, got {heartbeat_period_s!r}")
+        self.endpoint = parse_endpoint(endpoint)
+        self.source_system = source_system
+        self.source_component = source_component
+        self.target_system = target_system
+        self.target_component = target_component
+        self._tap = tap
+        self._heartbeat_period_s = heartbeat_period_s
+        self._max_tx_buffer_bytes = max_tx_buffer_bytes
+        self._mav = mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
+        self._mav.robust_parsing = True
+        self._framer = MavlinkFramer(self._mav)
+        self._counters = Counters(_COUNTER_NAMES)
+        self._subscribers: dict[str, list[MessageCallback]] = {}
+        self._services: list[tuple[str, Callable[[], Awaitable[None]]]] = []
+        self._service_tasks: list[asyncio.Task[None]] = []
+        self._task_group: asyncio.TaskGroup | None = None
+        self._transport: Transport | None = None
+        self._command_locks: dict[int, asyncio.Lock] = {}
+        self._foreign_seen: set[tuple[int, int]] = set()
+        self._callback_errors_logged: set[str] = set()
+        self._created_monotonic_s = time.monotonic()
+        self._closed = asyncio.Event()
+        self._is_closed = False
+
+    # -- Lifecycle
+
+    async def open(self) -> None:
+        if self._is_closed:
+            raise DriverInitError(f"MAVLink {self.endpoint}: the link was closed; make a new one")
+        if self._transport is not None:
+            return
+        transport: Transport
+        if self.endpoint.kind in ("udpin", "udpout"):
+            transport = UdpTransport(self, self.endpoint, self._max_tx_buffer_bytes)
+        elif self.endpoint.kind == "tcp":
+            transport = TcpTransport(self, self.endpoint, self._max_tx_buffer_bytes)
+        else:
+            transport = SerialTransport(self, self.endpoint, self._max_tx_buffer_bytes)
+        await transport.open()
+        self._transport = transport
+        log.info("MAVLink %s open: we are %d/%d, following system %d component %s",
+                 self.endpoint, self.source_system, self.source_component, self.target_system,
+                 self.target_component or "any")
+
+    async def close(self) -> None:
+        if self._is_closed:
+            return
+        self._is_closed = True
+        if self._transport is not None:
+            self._transport.close()
+        self._closed.set()
+        log.info("MAVLink %s closed: %s", self.endpoint, self.counters())
+
+    async def run(self) -> None:
+        if self._transport is None:
+            raise DriverInitError(f"MAVLink {self.endpoint}: run() before open()")
+        async with asyncio.TaskGroup() as group:
+            self._task_group = group
+            own = [group.create_task(self._transport.run(), name=f"mavlink-transport {self.endpoint}"),
+                   group.create_task(self._heartbeat_loop(), name="mavlink-heartbeat")]
+            for name, factory in self._services:
+                self._start_service(name, factory)
+            try:
+                await self._closed.wait()
+            finally:
+                self._task_group = None
+                for task in own + self._service_tasks:
+                    task.cancel()
+
+    def add_service(self, name: str, factory: Callable[[], Awaitable[None]]) -> None:
+        """Run ``await factory()`` inside :meth:`run` (restarted a second after an error)."""
+        self._services.append((name, factory))
+        if self._task_group is not None:
+            self._start_service(name, factory)
+
+    def _start_service(self, name: str, factory: Callable[[], Awaitable[None]]) -> None:
+        assert self._task_group is not None
+        self._service_tasks.append(self._task_group.create_task(self._run_service(name, factory), name=name))
+
+    async def _run_service(self, name: str, factory: Callable[[], Awaitable[None]]) -> None:
+        while True:
+            try:
+                await factory()
+                return
+            except Exception:
+                self._counters.add("service_errors")
+                log.exception("MAVLink service %s failed; restarting it in 1 s", name)
+                await asyncio.sleep(1.0)
+
+    async def _heartbeat_loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time()
+        while True:
+            self.send(self._mav.heartbeat_encode(
+                mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                mavlink.MAV_STATE_ACTIVE))
+            deadline += self._heartbeat_period_s
+            delay = deadline - loop.time()
+            if delay < 0.0:  # the loop was blocked: start the schedule again from now
+                deadline = loop.time()
+                delay = 0.0
+            await asyncio.sleep(delay)
+
+    # -- What the roles use
+
+    @property
+    def mav(self) -> Any:
+        """The pymavlink encoder (``link.mav.command_long_encode(...)``); do not call its ``send``."""
+        return self._mav
+
+    def local_address(self) -> tuple[str, int] | None:
+        """The bound UDP address (for ``udpin`` on port 0), else None."""
+        return self._transport.local_address() if self._transport is not None else None
+
+    def time_boot_ms(self) -> int:
+        """Our own ``time_boot_ms`` for outgoing messages: ms since this link was made."""
+        return int((time.monotonic() - self._created_monotonic_s) * 1000.0) & 0xFFFFFFFF
+
+    def subscribe(self, msg_type: str, callback: MessageCallback) -> Callable[[], None]:
+        """Call ``callback(msg, receive_monotonic_s)`` for each ``msg_type`` message from the
+        target; returns the function that unsubscribes."""
+        callbacks = self._subscribers.setdefault(msg_type, [])
+        callbacks.append(callback)
+
+        def unsubscribe() -> None:
+            if callback in callbacks:
+                callbacks.remove(callback)
+
+        return unsubscribe
+
+    def queue(self, *msg_types: str, maxsize: int = 256) -> MessageQueue:
+        """A :class:`MessageQueue` of these types from the target (use it in ``with``)."""
+        return MessageQueue(self, msg_types, maxsize)
+
+    def send(self, msg: MavMessage) -> bool:
+        """Encode and queue ``msg``; never blocks. False (and counted) when it was dropped."""
+        if self._transport is None or self._is_closed:
+            self._counters.add("tx_dropped")
+            return False
+        try:
+            data = msg.pack(self._mav)
+        except Exception as exc:  # struct.error for a field out of range, TypeError for a wrong type
+            self._counters.add("tx_encode_errors")
+            log.warning("MAVLink: cannot encode %s: %s", msg.get_type(), exc)
+            return False
+        self._mav.seq = (self._mav.seq + 1) % 256
+        if not self._transport.write(data):
+            self._counters.add("tx_dropped")
+            return False
+        self._counters.add("tx_messages")
+        if self._tap is not None:
+            self._emit_tap(TOPIC_TX, msg, time.monotonic(), self.source_system, self.source_component)
+        return True
+
+    async def command_long(
+        self,
+        command: int,
+        params: Sequence[float] = (),
+        *,
+        timeout_s: float = 1.0,
+        retries: int = 3,
+    ) -> int:
+        """Send COMMAND_LONG ``command`` with up to seven ``params``; return the MAV_RESULT of
+        its COMMAND_ACK.
+
+        Resends (with ``confirmation`` counting up) each time ``timeout_s`` passes
+        without an ack, ``retries`` times; an ack of MAV_RESULT_IN_PROGRESS keeps
+        waiting without resending. Raises :class:`DriverTimeoutError` if no final
+        ack comes. One command of each id is in flight at a time.
+        """
+        if len(params) > 7:
+            raise ValueError(f"command_long: at most 7 params, got {len(params)}")
+        values = [float(p) for p in params] + [0.0] * (7 - len(params))
+        name = command_name(command)
+        lock = self._command_locks.setdefault(command, asyncio.Lock())
+        async with lock:
+            with self.queue("COMMAND_ACK") as acks:
+                for attempt in range(retries + 1):
+                    self.send(self._mav.command_long_encode(
+                        self.target_system, self.target_component or 0, command, min(attempt, 255), *values))
+                    deadline = asyncio.get_running_loop().time() + timeout_s
+                    while True:
+                        remaining = deadline - asyncio.get_running_loop().time()
+                        if remaining <= 0.0:
+                            break
+                        try:
+                            ack, _ = await acks.get(remaining)
+                        except TimeoutError:
+                            break
+                        if ack.command != command:
+                            continue
+                        if ack.result == mavlink.MAV_RESULT_IN_PROGRESS:
+                            deadline = asyncio.get_running_loop().time() + timeout_s
+                            continue
+                        return int(ack.result)
+                    log.debug("MAVLink: no COMMAND_ACK for %s (try %d of %d)", name, attempt + 1, retries + 1)
+        raise DriverTimeoutError(
+            f"MAVLink {self.endpoint}: no COMMAND_ACK for {name} from system {self.target_system} "
+            f"after {retries + 1} tries of {timeout_s:g} s")
+
+    def counters(self) -> Mapping[str, int]:
+        values = self._counters.snapshot()
+        values["rx_garbage_bytes"] = self._framer.garbage_bytes
+        values["rx_bad_crc"] = self._framer.bad_crc
+        values["rx_malformed"] = self._framer.malformed
+        values["rx_truncated"] = self._framer.truncated
+        values["rx_unknown_msgid"] = self._framer.unknown
+        return values
+
+    # -- Receiving (called by the transports)
+
+    def _on_datagram(self, data: bytes, address: Any) -> None:
+        now = time.monotonic()
+        self._counters.add("rx_bytes", len(data))
+        messages = self._framer.feed(data, end_of_datagram=True)
+        from_target = any(m.get_srcSystem() == self.target_system for m in messages)
+        if messages and self._transport is not None:
+            self._transport.note_sender(address, from_target)
+        for msg in messages:
+            self._dispatch(msg, now)
+
+    def _on_stream_data(self, data: bytes) -> None:
+        now = time.monotonic()
+        self._counters.add("rx_bytes", len(data))
+        for msg in self._framer.feed(data):
+            self._dispatch(msg, now)
+
+    def _dispatch(self, msg: MavMessage, now: float) -> None:
+        msg_type: str = msg.get_type()
+        self._counters.add("rx_messages")
+        sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
+        if self._tap is not None:
+            self._emit_tap(TOPIC_RX, msg, now, sysid, compid)
+        if sysid != self.target_system:
+            self._counters.add("rx_other_system")
+            self._note_foreign(sysid, compid, msg_type)
+            return
+        if self.target_component and compid != self.target_component:
+            self._counters.add("rx_other_component")
+            self._note_foreign(sysid, compid, msg_type)
+            return
+        if not self._addressed_to_us(msg):
+            self._counters.add("rx_not_for_us")
+            return
+        for callback in tuple(self._subscribers.get(msg_type, ())):
+            try:
+                callback(msg, now)
+            except Exception:
+                self._counters.add("callback_errors")
+                if msg_type not in self._callback_errors_logged:
+                    self._callback_errors_logged.add(msg_type)
+                    log.exception("MAVLink: a %s subscriber failed (logged once; counted after)", msg_type)
+
+    def _addressed_to_us(self, msg: MavMessage) -> bool:
+        target_system = getattr(msg, "target_system", 0)
+        if target_system not in (0, self.source_system):
+            return False
+        target_component = getattr(msg, "target_component", 0)
+        return bool(target_component in (0, self.source_component))
+
+    def _note_foreign(self, sysid: int, compid: int, msg_type: str) -> None:
+        if (sysid, compid) in self._foreign_seen:
+            return
+        self._foreign_seen.add((sysid, compid))
+        log.info("MAVLink %s: ignoring system %d component %d (first seen: %s); we follow system %d "
+                 "component %s", self.endpoint, sysid, compid, msg_type, self.target_system,
+                 self.target_component or "any")
+
+    def _emit_tap(self, topic: str, msg: MavMessage, t: float, sysid: int, compid: int) -> None:
+        assert self._tap is not None
+        try:
+            fields = msg.to_dict()
+            fields.pop("mavpackettype", None)
+            record = {
+                "t_monotonic_s": t,
+                "msg_type": msg.get_type(),
+                "msg_id": msg.get_msgId(),
+                "sysid": sysid,
+                "compid": compid,
+                "seq": msg.get_seq(),
+                "fields": _json_safe(fields),
+            }
+            self._tap(topic, record)
+        except Exception:
+            self._counters.add("tap_errors")
+            log.debug("MAVLink tap failed", exc_info=True)
+
+
+def _json_safe(value: Any) -> Any:
+    """Replace NaN and infinities (not JSON) by None, recursively."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, bytes):
+        return value.hex()
+    return value
