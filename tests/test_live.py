@@ -215,3 +215,18 @@ def test_neurotrack_run_serves_the_live_view_of_its_run(tmp_path: Path) -> None:
     assert channels.planned_path_from_message(seen["/path/planned"][0]) == [(0.0, 0.0), (3.0, 0.0)]
     # the stopping ramp after tracking is streamed too
     assert [m for m in seen["/wheels/command"] if m["state"] == "stopping"]
+
+
+def test_the_live_address_comes_from_the_config_or_the_command_line() -> None:
+    from service.cli import _with_live_address
+    from service.config import ConfigError, DaemonConfig, parse_model
+
+    config = DaemonConfig()
+    assert (config.live.enabled, config.live.host, config.live.port) == (True, "127.0.0.1", 8765)
+    served = _with_live_address(config, "127.0.0.2:9000")
+    assert (served.live.enabled, served.live.host, served.live.port) == (True, "127.0.0.2", 9000)
+    assert not _with_live_address(config, None).live.enabled
+    with pytest.raises(ConfigError, match="HOST:PORT"):
+        _with_live_address(config, "9000")
+    with pytest.raises(ConfigError, match=r"live\.host"):
+        parse_model(DaemonConfig, {"live": {"host": "rover.local"}}, "rover.yaml")
