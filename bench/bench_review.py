@@ -1,6 +1,6 @@
 """Review benchmark: peak memory and time per MB of log, streaming review against the one before it.
 
-    python bench/bench_review.py [--gigabytes 1.0] [--baseline-megabytes 100] [--keep DIR]
+    python bench/bench_review.py [--gigabytes 1.0] [--baseline-megabytes 100] [--keep DIR | --reuse DIR]
 
 1. Writes a daemon-like run (100 Hz steps, wheel feedback and commands, a
    state change a minute, recorder stats; zstd chunks as the daemon writes
@@ -19,6 +19,7 @@ Prints figures, asserts nothing: the machine is shared, read the numbers with th
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import subprocess
@@ -112,14 +113,20 @@ def main() -> None:
     parser.add_argument("--gigabytes", type=float, default=1.0)
     parser.add_argument("--baseline-megabytes", type=float, default=100.0)
     parser.add_argument("--keep", type=Path, default=None, help="write the logs here and keep them")
+    parser.add_argument("--reuse", type=Path, default=None,
+                        help="review the logs a run with --keep left in this folder (its small/ and large/)")
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory(dir=args.keep) as tmp:
-        work = Path(tmp)
+    with contextlib.ExitStack() as stack:
+        work = args.reuse or Path(stack.enter_context(tempfile.TemporaryDirectory(dir=args.keep)))
         old = subprocess.run(["git", "show", f"{OLD_REVIEW_COMMIT}:service/recording/review.py"],
                              check=True, capture_output=True, text=True, cwd=Path(__file__).resolve().parent).stdout
         (work / "old_review.py").write_text(old)
-        small, small_s = write_log(work / "small", int(args.baseline_megabytes * 1024 * 1024))
-        large, large_s = write_log(work / "large", int(args.gigabytes * 1024**3))
+        if args.reuse:
+            small, small_s = sorted((work / "small").glob("*.mcap")), math.nan
+            large, large_s = sorted((work / "large").glob("*.mcap")), math.nan
+        else:
+            small, small_s = write_log(work / "small", int(args.baseline_megabytes * 1024 * 1024))
+            large, large_s = write_log(work / "large", int(args.gigabytes * 1024**3))
         small_mb = sum(f.stat().st_size for f in small) / 1e6
         large_mb = sum(f.stat().st_size for f in large) / 1e6
         print(f"logs: baseline {small_mb:.0f} MB in {len(small)} file(s) (written in {small_s:.0f} s); "

@@ -1,8 +1,9 @@
 """Reading recorded files for review: one message at a time, every chunk's CRC checked, damage named.
 
 A complete file (summary and footer) is read through its chunk index, chunk by
-chunk in log-time order, so memory holds only the chunks whose time ranges
-overlap (one or two), whatever the file's size. Every chunk's CRC is checked;
+chunk in file order and each chunk's messages in the order they were written
+(the recorder writes in the order its callers queued), so memory holds one
+chunk whatever the file's size. Every chunk's CRC is checked;
 a chunk that does not decompress or whose CRC does not match is skipped and
 reported as a :class:`Damage` (its byte offset and length, the time range it
 held, and how many messages its index says it held), and the reading goes on
@@ -22,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import glob
-import heapq
 import io
 import logging
 from collections import Counter
@@ -193,8 +193,8 @@ def one_per_run_file(infos: Sequence[FileInfo]) -> tuple[list[FileInfo], list[tu
 # --- reading the messages ------------------------------------------------------------------
 
 def read_messages(info: FileInfo) -> Iterator[RawMessage]:
-    """The file's messages, in log-time order for a complete file (file order for an incomplete
-    one); counts them in ``info.read`` and notes what could not be read in ``info.damage``."""
+    """The file's messages in the order written; counts them in ``info.read`` and notes what could
+    not be read in ``info.damage``."""
     if info.complete:
         yield from _read_indexed(info)
     else:
@@ -226,25 +226,19 @@ def _read_indexed(info: FileInfo) -> Iterator[RawMessage]:
         reader = SeekingReader(stream, validate_crcs=True)
         summary = reader.get_summary()
         if summary is None or not summary.chunk_indexes:
-            for _schema, channel, message in reader.iter_messages(log_time_order=True):
+            for _schema, channel, message in reader.iter_messages(log_time_order=False):
                 info.read[channel.topic] += 1
                 yield channel.topic, channel.message_encoding, message.log_time, message.data
             return
-        # A heap over chunks and their messages, by log time: a chunk is opened only when its
-        # first message is due, so only chunks whose time ranges overlap are held at once.
-        queue: list[tuple[int, int, int, object]] = []
-        for chunk_index in summary.chunk_indexes:
-            heapq.heappush(queue, (chunk_index.message_start_time, chunk_index.chunk_start_offset, -1, chunk_index))
-        while queue:
-            _log_time, offset, _order, item = heapq.heappop(queue)
-            if isinstance(item, ChunkIndex):
-                for n, message in enumerate(_chunk_messages(stream, summary, item, info)):
-                    heapq.heappush(queue, (message.log_time, offset, n, message))
-                continue
-            assert isinstance(item, Message)
-            channel = summary.channels[item.channel_id]
-            info.read[channel.topic] += 1
-            yield channel.topic, channel.message_encoding, item.log_time, item.data
+        # Chunk by chunk in file order, each chunk's messages in the order written: one chunk in
+        # memory at a time. (A log-time merge across chunks would open every chunk whose time range
+        # overlaps: with the lock-step simulator's clock beside the recorder's wall-clock stats, that
+        # is every chunk of the file.)
+        for chunk_index in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            for message in _chunk_messages(stream, summary, chunk_index, info):
+                channel = summary.channels[message.channel_id]
+                info.read[channel.topic] += 1
+                yield channel.topic, channel.message_encoding, message.log_time, message.data
 
 
 def _chunk_messages(stream: io.BufferedReader, summary: Summary, index: ChunkIndex,

@@ -16,7 +16,8 @@ It never lies about what it read:
 - a crashed file and its ``.recovered.mcap`` are one file of one run: the
   complete copy is read, once.
 
-It streams: messages are decoded one at a time into running metrics
+It streams: files in the order of their first record, each chunk by chunk in
+the order written, messages decoded one at a time into running metrics
 (:class:`service.tracking.metrics.MetricsAccumulator`) and decimated plot
 series, so memory stays bounded whatever the log's size, and time is linear
 in it. With ``--csv`` every step, feedback and event is written as it is read.
@@ -141,7 +142,8 @@ class RunLog:
     duplicates: list[tuple[Path, Path]] = field(default_factory=list)
     states: list[Event] = field(default_factory=list)
     failsafes: list[Event] = field(default_factory=list)
-    #: The last ``/recorder/stats`` of each run, and every (log time, run id, dropped so far).
+    #: The latest ``/recorder/stats`` of each run (the highest counts), and every (log time, run id,
+    #: dropped so far).
     last_stats: dict[str, dict[str, Any]] = field(default_factory=dict)
     drop_history: list[tuple[int, str, int]] = field(default_factory=list)
     summaries: list[dict[str, Any]] = field(default_factory=list)
@@ -232,7 +234,7 @@ def _merged(pieces: Sequence[_Piece]) -> MetricsAccumulator:
 # --- the scan: one pass over the messages ------------------------------------------------------
 
 class _Scan:
-    """Consumes the run's messages in log-time order; holds only running figures and decimated series."""
+    """Consumes the run's messages in the order recorded; holds only running figures and decimated series."""
 
     def __init__(self, run: RunLog, plot: PlotData, csv_dir: Path | None) -> None:
         self.run = run
@@ -314,8 +316,11 @@ class _Scan:
             self._event(topic, log_time_ns, body)
         elif topic == channels.TOPIC_RECORDER_STATS:
             run_id = str(body.get("run_id", ""))
-            run.last_stats[run_id] = body
-            run.drop_history.append((log_time_ns, run_id, int(body.get("messages_dropped", 0))))
+            dropped = int(body.get("messages_dropped", 0))
+            kept = run.last_stats.get(run_id)
+            if kept is None or dropped >= int(kept.get("messages_dropped", 0)):  # the counts only grow
+                run.last_stats[run_id] = body
+            run.drop_history.append((log_time_ns, run_id, dropped))
         elif topic == channels.TOPIC_SUMMARY:
             run.summaries.append(body)
         elif topic == channels.TOPIC_LOG:
@@ -418,15 +423,15 @@ def _explain(gap: Gap, run: RunLog) -> str:
         if damage.start_ns is not None and damage.end_ns is not None and \
                 damage.start_ns <= gap.to_ns and damage.end_ns >= gap.from_ns:
             return "damaged"
+    # Stats come at least once a second: the drop count before the gap, against the first after it.
     before: dict[str, int] = {}
+    after: dict[str, int] = {}
     for time_ns, run_id, dropped in run.drop_history:
         if time_ns <= gap.from_ns:
-            before[run_id] = dropped
-        elif dropped > before.get(run_id, 0):
-            return "dropped"
-        elif time_ns > gap.to_ns + 2_000_000_000:  # stats come at least once a second
-            break
-    return ""
+            before[run_id] = max(before.get(run_id, 0), dropped)
+        elif time_ns <= gap.to_ns + 2_000_000_000:
+            after[run_id] = max(after.get(run_id, 0), dropped)
+    return "dropped" if any(n > before.get(run_id, 0) for run_id, n in after.items()) else ""
 
 
 def _segments(scan: _Scan) -> tuple[list[Segment], list[list[_Piece]], list[Gap], list[int]]:
