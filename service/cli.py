@@ -208,8 +208,9 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
         notifier.stopping()
         counters = {name: dict(link.counters()) for name, link in zip(
             (getattr(link, "name", "link") for link in assembly.links), assembly.links, strict=True)}
-        if recorder is not None:
-            recorder.write("/summary", {"ended_by": summary.ended_by, "exit_code": summary.exit_code,
+        for sink in (recorder, live):
+            if sink is not None:
+                sink.write("/summary", {"ended_by": summary.ended_by, "exit_code": summary.exit_code,
                                         "failsafes": summary.failsafes, "overruns": summary.overruns,
                                         "cycles": summary.cycles, "counters": counters,
                                         **(summary.metrics or {})})
