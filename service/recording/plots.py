@@ -26,7 +26,7 @@ is local NED, x north, y east), with equal scales on both axes.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,6 +44,11 @@ _DPI = 100
 _WIDE = (10.0, 5.5)
 #: Samples each plotted series keeps at least (at most twice this).
 MAX_POINTS = 6000
+
+#: State changes labelled with their reason at most (a run with more gets lines without labels).
+MAX_STATE_LABELS = 40
+#: Shaded bands of limit activity at most (neighbours are joined beyond this).
+MAX_LIMIT_BANDS = 400
 
 STEP_COLUMNS = ("t", "x", "y", "x_d", "y_d", "v_c", "v_c_raw", "v_d", "w_c", "w_c_raw", "w_d", "e_D", "e_L",
                 "e_theta", "v_s", "beta", "wheel_left", "wheel_right")
@@ -138,7 +143,7 @@ class PlotData:
                 self.limits[-1] = (t0, t_s, "|".join(sorted(set(merged.split("|")))))
                 return
         self.limits.append((start, t_s, names))
-        if len(self.limits) > 2000:  # join neighbours pairwise: bounded, still where the limits acted
+        if len(self.limits) > MAX_LIMIT_BANDS:  # join neighbours pairwise: bounded, still where limits acted
             joined = [(a[0], b[1], "|".join(sorted(set(a[2].split("|")) | set(b[2].split("|")))))
                       for a, b in zip(self.limits[::2], self.limits[1::2], strict=False)]
             if len(self.limits) % 2:
@@ -173,14 +178,17 @@ _MARKER_STYLE = {"state": ("tab:green", "--"), "failsafe": ("tab:red", "-"), "se
 
 
 def _decorate(axes_list: Sequence[object], data: PlotData, *, label_markers: bool = True) -> None:
-    """Shade where limits acted; mark state changes, failsafes and segments (labelled on the top axes)."""
+    """Shade where limits acted; mark state changes, failsafes and segments (labelled on the top axes;
+    beyond :data:`MAX_STATE_LABELS` state changes, only failsafes are labelled)."""
+    states = sum(1 for m in data.markers if m.kind == "state")
     for n, axes in enumerate(axes_list):
         for t0, t1, _names in data.limits:
             axes.axvspan(t0, t1, color="tab:orange", alpha=0.12, linewidth=0)  # type: ignore[attr-defined]
         for marker in data.markers:
             color, style = _MARKER_STYLE.get(marker.kind, ("black", "--"))
             axes.axvline(marker.t_s, color=color, linestyle=style, linewidth=1.0)  # type: ignore[attr-defined]
-            if n == 0 and label_markers and marker.kind != "segment":
+            labelled = marker.kind == "failsafe" or (marker.kind == "state" and states <= MAX_STATE_LABELS)
+            if n == 0 and label_markers and labelled:
                 label = marker.label if len(marker.label) <= _LABEL_CHARS else marker.label[:_LABEL_CHARS - 1] + "…"
                 text = axes.annotate(label, (marker.t_s, 0.98), xycoords=("data", "axes fraction"),  # type: ignore[attr-defined]
                                      rotation=90, va="top", ha="right", fontsize=6, color=color,
@@ -326,19 +334,18 @@ def write_plots(data: PlotData, out_dir: Path, prefix: str = "") -> list[Path]:
     if not len(data.steps):
         return []
     out_dir.mkdir(parents=True, exist_ok=True)
-    figures: list[tuple[str, Figure | None]] = [
-        ("path", path_figure(data)),
-        ("velocities", velocity_figure(data)),
-        ("errors", error_figure(data)),
-        ("neurons", neuron_figure(data)),
-        ("wheels", wheel_figure(data)),
+    makers: list[tuple[str, Callable[[PlotData], Figure | None]]] = [
+        ("path", path_figure), ("velocities", velocity_figure), ("errors", error_figure),
+        ("neurons", neuron_figure), ("wheels", wheel_figure),
     ]
     written: list[Path] = []
-    for name, figure in figures:
+    for name, make in makers:  # one figure alive at a time
+        figure = make(data)
         if figure is None:
             continue
         path = out_dir / f"{prefix}{name}.png"
         figure.savefig(path, dpi=_DPI)
+        figure.clear()
         written.append(path)
     return written
 
