@@ -123,7 +123,7 @@ def test_a_recorded_field_run_reads_back_and_reviews(tmp_path: Path) -> None:
     import jsonschema
     from mcap.reader import make_reader
 
-    from service.recording.review import load_run
+    from service.recording.review import review
 
     summary, observer, _ = run(straight_config(recorder={"enabled": True, "directory": str(tmp_path)}),
                                faults=("axis-right@2.5",))
@@ -142,9 +142,14 @@ def test_a_recorded_field_run_reads_back_and_reviews(tmp_path: Path) -> None:
                   "/log", "/can/rx", "/can/tx", "/summary", "/recorder/stats"):
         assert topics.get(topic, 0) > 0, (topic, topics)
     assert topics["/tracker/step"] == len(observer.steps)
-    run_log = load_run(files)
+    result = review(files, write_plots=False)
+    run_log = result.run
     assert [event.reason for event in run_log.failsafes] == summary.failsafes
-    assert len(run_log.steps) == len(observer.steps)
+    assert run_log.steps == len(observer.steps) and result.exit_code == 0
+    assert run_log.dropped_messages() == 0
+    assert run_log.planned_path == [(0.0, 0.0), (3.0, 0.0)]
+    # the stopping phase is in the log: commands sent after tracking ended
+    assert topics["/wheels/command"] > len(observer.steps)
 
 
 def test_a_full_disk_stops_the_recording_not_the_rover(mount_tmpfs: Callable[[str], Path]) -> None:
