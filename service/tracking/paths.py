@@ -165,7 +165,10 @@ def compile_expression(text: str, where: str) -> Callable[[float], float]:
     def evaluate(u: float) -> float:
         return float(eval(code, {"__builtins__": {}}, {**_EXPRESSION_NAMES, "u": u}))
 
-    evaluate(0.0)  # fail now, naming the expression, rather than mid-run
+    try:  # fail now, naming the expression, rather than mid-run (a curve starts at u = 0)
+        evaluate(0.0)
+    except (ArithmeticError, ValueError, TypeError) as exc:
+        raise ValueError(f"{where}: {text!r} cannot be evaluated at u = 0: {exc}") from None
     return evaluate
 
 
@@ -356,7 +359,11 @@ class WaypointPath:
         points += [end for _, end in self._segments[self._robot_segment:]]
         distinct = [p for i, p in enumerate(points) if i == 0 or math.dist(p, points[i - 1]) > 1e-3]
         if len(distinct) < 2:
-            distinct = [(robot.x_m, robot.y_m), self._segments[-1][1]]
+            # The rover is at the end: nothing is left. The last END_SNAP_M of the last
+            # segment ends where this path ends, with its heading, and its first sample
+            # is finished (the rover is within the snap distance of its end).
+            (end_x, end_y), (ux, uy) = self._segments[-1][1], self._geometry[-1][2:4]
+            distinct = [(end_x - self.END_SNAP_M * ux, end_y - self.END_SNAP_M * uy), (end_x, end_y)]
         return WaypointPath(distinct, self.v0_mps, self.tau_s, self.tau2_m)
 
     def sample(self, t_s: float, robot: Pose2D) -> DesiredState:
