@@ -74,6 +74,8 @@ mutation: setup
 bench: setup
 	$(VPY) bench/bench_tracker.py
 	$(VPY) bench/bench_recorder.py
+	$(VPY) bench/bench_live.py
+	$(VPY) bench/bench_review.py  # writes and reviews a 1 GB log: about 20 minutes
 
 clean-venv:
 	rm -rf $(VENV)
