@@ -1,0 +1,369 @@
+"""A reference that respects the rover: the geometry and the speed the desired posture is given.
+
+This is an extension of the paper, not the paper. Section V moves the desired point along the
+polyline at ``v_r = v0 (1 - exp(-t/tau)) (1 - exp(-s/tau2))`` whatever the rover can do, and its
+heading jumps at each corner: at speed the rover then swings past the corner and trails the
+desired point. Equations (27)-(30) stay the control law; what they are given changes:
+
+1. **The posture** (``P_d`` of (3), fed to (27)-(30)): each corner is replaced by a curve whose
+   curvature ramps up linearly, holds, and ramps down (:func:`corner_piece`), the gentlest that
+   passes within ``corner_tolerance_m`` of the corner, so ``theta_d`` turns continuously.
+2. **The desired speed** (``v_r`` of (27)-(28)): the largest speed at which the rover can stay
+   on the smoothed path, from its limits: through a corner, its turn rate, wheel speed and
+   actuator lag (:func:`corner_speed_mps`), the curvature ramps long enough for the angular
+   acceleration (:func:`transition_length_m`); before a corner and before the goal, a braking
+   curve that allows for the actuator's lag (:func:`braking_speed_mps`); after a corner, the
+   acceleration limit (:func:`accelerating_speed_mps`); then a first-order smoothing
+   (:func:`smoothed_speed_mps`) taken as far ahead as it delays, so the desired acceleration has
+   no steps. The start ramp ``1 - exp(-t/tau)`` of III-A stays; the lag-aware braking curve
+   replaces the stop ramp ``1 - exp(-s/tau2)``.
+3. **The desired turn rate** (``w_d`` of (28)): ``w_d = v_r kappa``, ``kappa`` the curvature
+   of the smoothed path the actuator's lag ahead of the desired point (0 on the straights, as
+   in section V), so the turn is commanded when the rover has to start it.
+4. **The desired point's progress**: its lead over the rover's closest point on the path is
+   bounded (see :class:`service.tracking.paths.PlannedWaypointPath`).
+
+Pure functions of numbers, one per step; the limits planned with are a margin below the rover's
+own, so the controller keeps room for its corrections.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from service.tracking.geometry import Polyline
+from service.tracking.limits import RoverLimits
+from service.tracking.types import wrap_angle_rad
+
+
+@dataclass(frozen=True, slots=True)
+class ProfileLimits:
+    """The limits the desired speed is planned with (SI; inf for none)."""
+
+    max_speed_mps: float
+    max_turn_rate_radps: float
+    #: Largest wheel rim speed, m/s.
+    max_wheel_rim_mps: float
+    track_width_m: float
+    max_accel_mps2: float
+    max_ang_accel_radps2: float
+    #: The actuator's lag: how long after a command the rover's speed follows it (first-order).
+    actuator_lag_s: float = 0.0
+    #: The farthest the smoothed path may pass from a corner.
+    corner_tolerance_m: float = 0.05
+    #: The desired speed and curvature pass a first-order lag of this time constant, so that
+    #: the desired acceleration and turn rate have no steps (a bounded jerk); they are taken
+    #: this much time ahead along the path, so the lag does not delay them.
+    speed_smoothing_s: float = 0.2
+
+    @staticmethod
+    def from_rover(limits: RoverLimits, v0_mps: float, actuator_lag_s: float, corner_tolerance_m: float,
+                   margin: float = 0.8) -> ProfileLimits:
+        """The rover's limits times ``margin`` (speed also capped at the cruise speed ``v0``)."""
+        return ProfileLimits(
+            max_speed_mps=min(v0_mps, limits.max_speed_mps),
+            max_turn_rate_radps=margin * limits.max_turn_rate_radps,
+            max_wheel_rim_mps=margin * limits.max_wheel_speed_radps * limits.wheel_radius_m,
+            track_width_m=limits.track_width_m,
+            max_accel_mps2=margin * limits.max_accel_mps2,
+            max_ang_accel_radps2=margin * limits.max_ang_accel_radps2,
+            actuator_lag_s=actuator_lag_s, corner_tolerance_m=corner_tolerance_m)
+
+
+# --- 1. the posture: corners become arcs -------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Piece:
+    """A straight (``kappa = 0``) or an arc of the smoothed path, by where it starts."""
+
+    s_start_m: float
+    length_m: float
+    x_m: float
+    y_m: float
+    heading_rad: float
+    #: Signed curvature d(theta)/ds, 1/m: positive turns clockwise (right) in NED.
+    kappa_radpm: float
+
+    @property
+    def s_end_m(self) -> float:
+        return self.s_start_m + self.length_m
+
+    def pose_at(self, along_m: float) -> tuple[float, float, float]:
+        """``(x, y, theta)`` at ``along_m`` from this piece's start."""
+        theta0, k = self.heading_rad, self.kappa_radpm
+        if k == 0.0:
+            return self.x_m + along_m * math.cos(theta0), self.y_m + along_m * math.sin(theta0), theta0
+        theta = theta0 + k * along_m
+        # Centre at p0 + (1/k)(-sin theta0, cos theta0); the point at (1/k)(sin theta, -cos theta) from it.
+        return (self.x_m + (math.sin(theta) - math.sin(theta0)) / k,
+                self.y_m + (math.cos(theta0) - math.cos(theta)) / k, theta)
+
+    def closest_along_m(self, x_m: float, y_m: float) -> float:
+        """Where on this piece the point ``(x, y)`` is closest (clamped to the piece)."""
+        theta0, k = self.heading_rad, self.kappa_radpm
+        if k == 0.0:
+            along = (x_m - self.x_m) * math.cos(theta0) + (y_m - self.y_m) * math.sin(theta0)
+        else:
+            cx, cy = self.x_m - math.sin(theta0) / k, self.y_m + math.cos(theta0) / k
+            phi = math.atan2(y_m - cy, x_m - cx)
+            theta = phi + math.pi / 2.0 if k > 0.0 else phi - math.pi / 2.0
+            sweep = wrap_angle_rad(theta - theta0)
+            along = sweep / k
+            if along < -0.5 * self.length_m:  # wrapped the wrong way round a short arc
+                along += 2.0 * math.pi / abs(k)
+        return min(max(along, 0.0), self.length_m)
+
+
+@dataclass(frozen=True, slots=True)
+class CornerPiece:
+    """A corner turned along a curve whose curvature ramps linearly up to ``kappa_peak``, holds,
+    and ramps down (clothoid transitions around a circular arc), so that ``w_d = v kappa`` rises
+    no faster than the angular acceleration allows. Sampled every ``ds_m`` from its start."""
+
+    s_start_m: float
+    length_m: float
+    xs: tuple[float, ...]
+    ys: tuple[float, ...]
+    thetas: tuple[float, ...]
+    kappas: tuple[float, ...]
+    ds_m: float
+    #: The largest curvature along it (signed like the turn).
+    kappa_radpm: float
+
+    @property
+    def s_end_m(self) -> float:
+        return self.s_start_m + self.length_m
+
+    def _index(self, along_m: float) -> tuple[int, float]:
+        position = min(max(along_m, 0.0), self.length_m) / self.ds_m
+        index = min(int(position), len(self.xs) - 2)
+        return index, position - index
+
+    def pose_at(self, along_m: float) -> tuple[float, float, float]:
+        i, f = self._index(along_m)
+        return (self.xs[i] + f * (self.xs[i + 1] - self.xs[i]), self.ys[i] + f * (self.ys[i + 1] - self.ys[i]),
+                self.thetas[i] + f * (self.thetas[i + 1] - self.thetas[i]))
+
+    def kappa_at(self, along_m: float) -> float:
+        i, f = self._index(along_m)
+        return self.kappas[i] + f * (self.kappas[i + 1] - self.kappas[i])
+
+    def closest_along_m(self, x_m: float, y_m: float) -> float:
+        best, best_sq = 0, math.inf
+        for i, (px, py) in enumerate(zip(self.xs, self.ys, strict=True)):
+            d_sq = (px - x_m) ** 2 + (py - y_m) ** 2
+            if d_sq < best_sq:
+                best, best_sq = i, d_sq
+        return best * self.ds_m
+
+
+def corner_curvature(s_m: float, kappa_peak: float, transition_m: float, arc_m: float) -> float:
+    """The curvature ``s_m`` into a corner: a linear ramp over ``transition_m``, ``arc_m`` at the
+    peak, a linear ramp down."""
+    if transition_m > 0.0 and s_m < transition_m:
+        return kappa_peak * s_m / transition_m
+    if s_m <= transition_m + arc_m:
+        return kappa_peak
+    return kappa_peak * max(1.0 - (s_m - transition_m - arc_m) / transition_m, 0.0) if transition_m > 0.0 else 0.0
+
+
+def integrate_corner(turn_rad: float, kappa_peak: float, transition_m: float,
+                     samples: int) -> tuple[list[float], list[float], list[float], list[float], float]:
+    """The corner's curve from its entry (origin, heading 0): ``xs, ys, thetas, kappas`` every
+    ``ds``, and ``ds``. The ramps each turn by ``kappa transition / 2``, the arc by the rest."""
+    turn = abs(turn_rad)
+    transition_m = min(transition_m, turn / kappa_peak)
+    arc_m = turn / kappa_peak - transition_m
+    length_m = 2.0 * transition_m + arc_m
+    ds = length_m / samples
+    sign = 1.0 if turn_rad > 0.0 else -1.0
+    xs, ys, thetas, kappas = [0.0], [0.0], [0.0], [0.0]
+    for k in range(1, samples + 1):
+        k_mid = sign * corner_curvature((k - 0.5) * ds, kappa_peak, transition_m, arc_m)
+        theta_mid = thetas[-1] + 0.5 * k_mid * ds
+        xs.append(xs[-1] + ds * math.cos(theta_mid))
+        ys.append(ys[-1] + ds * math.sin(theta_mid))
+        thetas.append(thetas[-1] + k_mid * ds)
+        kappas.append(sign * corner_curvature(k * ds, kappa_peak, transition_m, arc_m))
+    return xs, ys, thetas, kappas, ds
+
+
+def corner_fit(turn_rad: float, xs: list[float], ys: list[float]) -> tuple[float, float]:
+    """``(T, deviation)``: how far before the vertex the corner's curve starts (the legs meet at
+    the vertex), and the farthest it passes from the vertex (at its middle, by symmetry)."""
+    ex, ey = xs[-1], ys[-1]
+    # The outgoing leg through the curve's end meets the incoming one (y = 0) at the vertex.
+    vx = ex - ey / math.tan(turn_rad)
+    deviation = min(math.hypot(x - vx, y) for x, y in zip(xs, ys, strict=True))
+    return vx, deviation
+
+
+def corner_speed_mps(kappa_peak: float, limits: ProfileLimits) -> float:
+    """The speed through a corner of peak curvature ``kappa``: :func:`turn_speed_limit_mps`
+    without the ramp-up term (the transitions give the turn rate its time)."""
+    return turn_speed_limit_mps(kappa_peak, limits, ramp=False)
+
+
+def transition_length_m(kappa_peak: float, speed_mps: float, limits: ProfileLimits) -> float:
+    """The ramp length over which ``w = v kappa`` rises at the planned angular acceleration:
+    ``v^2 kappa / alpha`` (at least a centimetre)."""
+    if math.isinf(limits.max_ang_accel_radps2):
+        return 0.01
+    return max(speed_mps * speed_mps * kappa_peak / limits.max_ang_accel_radps2, 0.01)
+
+
+def corner_piece(turn_rad: float, room_m: float, limits: ProfileLimits) -> tuple[float, float, float, list[float],
+                                                                                 list[float], list[float],
+                                                                                 list[float], float]:
+    """The gentlest corner curve (the smallest peak curvature, so the fastest) that passes within
+    ``corner_tolerance_m`` of the vertex and starts no more than ``room_m`` before it. Bisection
+    on the peak curvature: both the deviation and the room taken shrink as it grows.
+    Returns ``kappa_peak, T, speed, xs, ys, thetas, kappas, ds``."""
+    def fit(kappa: float, samples: int) -> tuple[float, float, float, tuple[list[float], list[float], list[float],
+                                                                              list[float], float]]:
+        speed = corner_speed_mps(kappa, limits)
+        curve = integrate_corner(turn_rad, kappa, transition_length_m(kappa, speed, limits), samples)
+        T, deviation = corner_fit(turn_rad, curve[0], curve[1])
+        return T, deviation, speed, curve
+
+    lo, hi = math.log(abs(turn_rad) / (4.0 * max(room_m, 1e-3))), math.log(1e3)
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        T, deviation, _, _ = fit(math.exp(mid), 200)
+        if deviation <= limits.corner_tolerance_m and room_m >= T:
+            hi = mid
+        else:
+            lo = mid
+    kappa = math.exp(hi)
+    samples = max(200, int(abs(turn_rad) / kappa / 0.005) + 1)
+    T, _, speed, (xs, ys, thetas, kappas, ds) = fit(kappa, min(samples, 5000))
+    return kappa, T, speed, xs, ys, thetas, kappas, ds
+
+
+PathPiece = Piece | CornerPiece
+
+
+def smoothed_pieces(polyline: Polyline, limits: ProfileLimits) -> list[PathPiece]:
+    """The polyline with each corner replaced by its curve (:func:`corner_piece`); an inner leg
+    is shared between its two corners, the first and last legs belong to their one corner."""
+    points, headings, lengths = polyline.points, polyline.headings_rad, polyline.lengths_m
+    n_legs = len(lengths)
+    turns = [wrap_angle_rad(headings[i] - headings[i - 1]) for i in range(1, n_legs)]
+    corners: list[tuple[float, float, float, list[float], list[float], list[float], list[float], float] | None] = []
+    for i, turn in enumerate(turns, start=1):
+        room_in = lengths[i - 1] * (1.0 if i == 1 else 0.5)
+        room_out = lengths[i] * (1.0 if i == n_legs - 1 else 0.5)
+        corners.append(corner_piece(turn, min(room_in, room_out) * 0.999, limits) if abs(turn) > 1e-6 else None)
+    tangents = [0.0 if c is None else c[1] for c in corners]
+    pieces: list[PathPiece] = []
+    s = 0.0
+    for leg in range(n_legs):
+        cut_start = tangents[leg - 1] if leg > 0 else 0.0
+        cut_end = tangents[leg] if leg < n_legs - 1 else 0.0
+        (ax, ay), heading = points[leg], headings[leg]
+        length = max(lengths[leg] - cut_start - cut_end, 0.0)
+        if length > 1e-6:
+            pieces.append(Piece(s, length, ax + cut_start * math.cos(heading), ay + cut_start * math.sin(heading),
+                                heading, 0.0))
+            s += length
+        corner = corners[leg] if leg < n_legs - 1 else None
+        if corner is not None:
+            kappa, T, _, xs, ys, thetas, kappas, ds = corner
+            bx, by = points[leg + 1]
+            ox, oy = bx - T * math.cos(heading), by - T * math.sin(heading)
+            c, si = math.cos(heading), math.sin(heading)
+            gx = tuple(ox + c * x - si * y for x, y in zip(xs, ys, strict=True))
+            gy = tuple(oy + si * x + c * y for x, y in zip(xs, ys, strict=True))
+            length_c = ds * (len(xs) - 1)
+            pieces.append(CornerPiece(s, length_c, gx, gy, tuple(heading + t for t in thetas), tuple(kappas), ds,
+                                      math.copysign(kappa, turns[leg])))
+            s += length_c
+    return pieces
+
+
+# --- 2. the desired speed -----------------------------------------------------------------------
+
+
+def turn_speed_limit_mps(kappa_radpm: float, limits: ProfileLimits, ramp: bool = True) -> float:
+    """The largest speed along a curvature ``kappa`` the rover can keep to:
+
+    - its turn rate: ``v |kappa| <= w_max``;
+    - its faster wheel (25)-(26): ``v (1 + D_w |kappa| / 2) <= rim speed``;
+    - the turn rate ``v |kappa|`` has to build up, at ``alpha`` after the actuator's lag ``T``:
+      meanwhile the rover runs on straight for about ``v (T + v |kappa| / (2 alpha))``; keep that
+      within half the arc's radius: ``(|kappa|/(2 alpha)) v^2 + T v <= 1 / (2 |kappa|)``.
+    """
+    k = abs(kappa_radpm)
+    speed = limits.max_speed_mps
+    if k == 0.0:
+        return speed
+    speed = min(speed, limits.max_turn_rate_radps / k,
+                limits.max_wheel_rim_mps / (1.0 + 0.5 * limits.track_width_m * k))
+    a = k / (2.0 * limits.max_ang_accel_radps2) if ramp and math.isfinite(limits.max_ang_accel_radps2) else 0.0
+    b, c = limits.actuator_lag_s, 0.5 / k
+    if a > 0.0:
+        speed = min(speed, (-b + math.sqrt(b * b + 4.0 * a * c)) / (2.0 * a))
+    elif b > 0.0:
+        speed = min(speed, c / b)
+    return speed
+
+
+def braking_speed_mps(distance_m: float, v_end_mps: float, accel_mps2: float, lag_s: float) -> float:
+    """The largest speed from which the rover is down to ``v_end`` within ``distance_m``,
+    braking at ``accel`` after its actuator's lag ``T`` (during which it keeps the excess
+    ``v - v_end``): ``(v - v_end) T + (v^2 - v_end^2) / (2 a) <= d``, so
+    ``v = -a T + sqrt(a^2 T^2 + 2 a (d + v_end T) + v_end^2)``, which is ``v_end`` at ``d = 0``."""
+    d = max(distance_m, 0.0)
+    if math.isinf(accel_mps2):
+        return math.inf if lag_s == 0.0 else v_end_mps + d / lag_s
+    aT = accel_mps2 * lag_s
+    return -aT + math.sqrt(aT * aT + 2.0 * accel_mps2 * (d + v_end_mps * lag_s) + v_end_mps * v_end_mps)
+
+
+def accelerating_speed_mps(distance_m: float, v_start_mps: float, accel_mps2: float) -> float:
+    """The fastest the rover can be ``distance_m`` after a point it passed at ``v_start``:
+    ``sqrt(v_start^2 + 2 a d)``."""
+    if math.isinf(accel_mps2):
+        return math.inf
+    return math.sqrt(v_start_mps * v_start_mps + 2.0 * accel_mps2 * max(distance_m, 0.0))
+
+
+def planned_speed_mps(s_m: float, pieces: Sequence[PathPiece], caps_mps: Sequence[float], length_m: float,
+                      limits: ProfileLimits) -> float:
+    """The desired speed at arc length ``s_m``: its own piece's cap, the braking curve to every
+    slower piece ahead and to the stop at ``length_m``, the acceleration from every slower
+    piece behind."""
+    a, lag = limits.max_accel_mps2, limits.actuator_lag_s
+    speed = braking_speed_mps(length_m - s_m, 0.0, a, lag)
+    for piece, cap in zip(pieces, caps_mps, strict=True):
+        if piece.s_end_m <= s_m:
+            speed = min(speed, accelerating_speed_mps(s_m - piece.s_end_m, cap, a))
+        elif piece.s_start_m <= s_m:
+            speed = min(speed, cap)
+        else:
+            speed = min(speed, braking_speed_mps(piece.s_start_m - s_m, cap, a, lag))
+    return max(speed, 0.0)
+
+
+def smoothed_speed_mps(previous_mps: float, target_mps: float, dt_s: float, smoothing_s: float) -> float:
+    """One exact step of the first-order lag on the desired speed: toward ``target`` by
+    ``1 - exp(-dt / smoothing)`` of the way."""
+    if smoothing_s <= 0.0:
+        return target_mps
+    return previous_mps + (target_mps - previous_mps) * (1.0 - math.exp(-dt_s / smoothing_s))
+
+
+# --- 4. the desired point's lead ----------------------------------------------------------------
+
+
+def lead_factor(lead_m: float, free_lead_m: float, max_lead_m: float) -> float:
+    """How much of the planned speed the desired point takes: all of it while it leads the
+    rover's closest point by up to ``free_lead_m``, none at ``max_lead_m``, linear between."""
+    if lead_m <= free_lead_m:
+        return 1.0
+    if lead_m >= max_lead_m:
+        return 0.0
+    return (max_lead_m - lead_m) / (max_lead_m - free_lead_m)
