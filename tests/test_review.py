@@ -290,6 +290,10 @@ def test_a_gap_the_recorder_dropped_is_a_hole_not_a_segment(tmp_path: Path) -> N
                _peak_without_the_first_change(after))
     assert result["metrics"]["peak_accel_mps2"] == pytest.approx(peak)
     assert result["metrics"]["steps"] == len(before) + len(after)
+    accels = [(b.v_c_mps - a.v_c_mps) / b.dt_s for a, b in itertools.pairwise(after)]
+    jerk_after = max(abs(y - x) / 0.01 for x, y in itertools.pairwise(accels))
+    assert result["metrics"]["peak_jerk_mps3"] == pytest.approx(
+        max(tracking_metrics(before)["peak_jerk_mps3"], jerk_after))  # type: ignore[type-var]
 
 
 def _peak_without_the_first_change(steps: list[TrackerStep]) -> float:

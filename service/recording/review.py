@@ -198,16 +198,21 @@ class Review:
 
 # --- metrics over pieces -------------------------------------------------------------------
 
-def _add_without_change(accumulator: MetricsAccumulator, step: TrackerStep) -> None:
+def _add_without_change(accumulator: MetricsAccumulator, step: TrackerStep, *, jerk_only: bool = False) -> None:
     """Add a step whose change from the step before is unknown (steps are missing in between): its
-    per-step change is left out of the maxima."""
+    per-step change is left out of the maxima. The jerk of the step after it is unknown too (it is
+    the change of that unknown acceleration): ``jerk_only`` for that one."""
     kept = (accumulator.max_dv, accumulator.max_dw, accumulator.peak_accel, accumulator.peak_ang_accel)
+    jerk = accumulator.peak_jerk
     accumulator.add(step)
-    accumulator.max_dv, accumulator.max_dw, accumulator.peak_accel, accumulator.peak_ang_accel = kept
+    accumulator.peak_jerk = jerk
+    if not jerk_only:
+        accumulator.max_dv, accumulator.max_dw, accumulator.peak_accel, accumulator.peak_ang_accel = kept
 
 
 def _merged(pieces: Sequence[_Piece]) -> MetricsAccumulator:
-    """One accumulator for consecutive pieces (the later ones begin without a known change)."""
+    """One accumulator for consecutive pieces (the later ones begin without a known change). It
+    knows the fields of :class:`MetricsAccumulator`: a field added there must be joined here."""
     if len(pieces) == 1:
         return pieces[0].accumulator
     merged = MetricsAccumulator()
@@ -227,7 +232,14 @@ def _merged(pieces: Sequence[_Piece]) -> MetricsAccumulator:
         merged.max_dw = max(merged.max_dw, a.max_dw)
         merged.peak_accel = max(merged.peak_accel, a.peak_accel)
         merged.peak_ang_accel = max(merged.peak_ang_accel, a.peak_ang_accel)
+        merged.peak_jerk = max(merged.peak_jerk, a.peak_jerk)
         merged.sum_sq_cross += a.sum_sq_cross
+        merged.path_count += a.path_count
+        merged.sum_sq_path += a.sum_sq_path
+        merged.max_path = max(merged.max_path, a.max_path)
+        if a.corner_overshoot is not None:
+            merged.corner_overshoot = max(merged.corner_overshoot or 0.0, a.corner_overshoot)
+        merged.max_sign_changes = max(merged.max_sign_changes, a.max_sign_changes)
     return merged
 
 
@@ -244,6 +256,7 @@ class _Scan:
         self.previous_ns = 0
         self.state = ""
         self.pending_boundary = ""
+        self.after_hole = False
         self.dts: list[float] = []
         self.gap_s = 0.5
         self._csv: dict[str, Any] = {}
@@ -390,8 +403,11 @@ class _Scan:
             piece = self.pieces[-1]
             if hole:
                 _add_without_change(piece.accumulator, step)
+            elif self.after_hole:
+                _add_without_change(piece.accumulator, step, jerk_only=True)
             else:
                 piece.accumulator.add(step)
+        self.after_hole = hole or begins == "gap"
         piece.stop = index + 1
         if step.dt_s > 0 and len(self.dts) < 201:
             self.dts.append(step.dt_s)
