@@ -75,6 +75,8 @@ bench: setup
 	$(VPY) bench/bench_tracker.py
 	$(VPY) bench/bench_recorder.py
 	$(VPY) bench/bench_paths.py
+	$(VPY) bench/bench_live.py
+	$(VPY) bench/bench_review.py  # writes and reviews a 1 GB log: about 20 minutes
 
 clean-venv:
 	rm -rf $(VENV)

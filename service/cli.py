@@ -70,14 +70,21 @@ def cmd_scenario(args: argparse.Namespace) -> int:
             from service.recording.recorder import Recorder
 
             recorder = stack.enter_context(Recorder(
-                args.mcap, run_prefix=f"scenario-{config.name}",
-                metadata={"neurotrack.config": {"yaml": path.read_text(), "source": str(path)}}))
+                # Lock step: no real time is at stake, so a full queue waits for the writer, never drops.
+                args.mcap, run_prefix=f"scenario-{config.name}", backpressure=True,
+                metadata={"neurotrack.config": config_metadata(path.read_text(), str(path), config.rover)}))
             start_ns = time.time_ns()  # log times follow the simulated clock, so the log plays back at pace
             write_step = recorder.write_step
 
             def on_step(step: TrackerStep) -> None:
                 write_step(step, log_time_ns=start_ns + round(step.t_s * 1e9))
 
+        scenario = build_scenario(config, path.parent)
+        if recorder is not None:
+            from service.recording.channels import TOPIC_PLANNED_PATH, planned_path_message, planned_path_points
+
+            recorder.write(TOPIC_PLANNED_PATH, planned_path_message(planned_path_points(scenario.reference), start_ns),
+                           log_time_ns=start_ns)
         try:
             result = run_scenario(scenario, on_step=on_step)
         except (ValueError, ArithmeticError) as exc:  # an expression failing where the load check did not look
@@ -102,6 +109,8 @@ def cmd_scenario(args: argparse.Namespace) -> int:
         for plot in plot_files:
             print(f"  plot: {plot}")
         if recorder is not None:
+            stats = recorder.stats()
+            print(f"  recorded {stats.messages_written} messages, dropped {stats.messages_dropped}")
             for file in recorder.files:
                 print(f"  log:  {file}")
     return 0
@@ -119,6 +128,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     source = str(args.config) if args.config else "(embedded default: the simulated rover)"
     if args.no_record:
         config = config.model_copy(update={"recorder": config.recorder.model_copy(update={"enabled": False})})
+    if args.no_live or args.live:
+        config = _with_live_address(config, None if args.no_live else args.live)
     from drivers.interfaces import DriverInitError
     from service.runtime import EXIT_OK, EXIT_STARTUP
 
@@ -154,6 +165,20 @@ def cmd_check(args: argparse.Namespace) -> int:
                                                   if points is not None and length is not None else ""))
     print(f"{source}: ok: " + "; ".join(parts))
     return 0
+
+
+def _with_live_address(config: DaemonConfig, address: str | None) -> DaemonConfig:
+    """The config with the live view off (``address`` None) or on ``HOST:PORT``."""
+    from service.config import LiveViewConfig, parse_model
+
+    if address is None:
+        return config.model_copy(update={"live": config.live.model_copy(update={"enabled": False})})
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise ConfigError(f"--live {address!r}: expected HOST:PORT, e.g. 127.0.0.1:8765")
+    live = parse_model(LiveViewConfig, {**config.live.model_dump(), "enabled": True, "host": host.strip("[]"),
+                                        "port": int(port)}, "--live")
+    return config.model_copy(update={"live": live})
 
 
 async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, source: str, *,
@@ -192,7 +217,7 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
                                 rotate_max_duration_s=rec.rotate_max_duration_s,
                                 flush_interval_s=rec.flush_interval_s, fsync_interval_s=rec.fsync_interval_s,
                                 queue_max_messages=rec.queue_max_messages, compression=rec.compression,
-                                metadata={"neurotrack.config": {"yaml": config_text, "source": source}})
+                                metadata={"neurotrack.config": config_metadata(config_text, source, config.rover)})
             try:
                 await stack.enter_async_context(recorder)
             except RecorderError as exc:
@@ -204,7 +229,20 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
                 handler = recorder.log_handler()
                 logging.getLogger().addHandler(handler)
                 stack.callback(logging.getLogger().removeHandler, handler)
-        assembly = assemble(config, base_dir, tap=recorder.tap if recorder else None, reference=reference)
+        live = None
+        if config.live.enabled:
+            from service.recording.live import LiveView, LiveViewError
+
+            lv = config.live
+            live = LiveView(lv.host, lv.port, queue_max_messages=lv.queue_max_messages,
+                            client_backlog_messages=lv.client_backlog_messages)
+            try:
+                await stack.enter_async_context(live)
+            except LiveViewError as exc:
+                log.error("%s; running without it", exc)
+                live = None
+        taps = [sink.tap for sink in (recorder, live) if sink is not None]
+        assembly = assemble(config, base_dir, tap=fan_out(taps), reference=reference)
         background = []
         if config.sim.enabled:
             simulator = await stack.enter_async_context(embedded_simulator(config, base_dir, sim_faults))
@@ -212,9 +250,11 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
         for link in assembly.links:
             await stack.enter_async_context(link)
             background.append(link.run())
-        sinks = [sink for sink in (recorder, observer) if sink is not None]
-        loop = ControlLoop(config, assembly.pose_source, assembly.actuator, assembly.reference_factory,
-                           telemetry=TeeTelemetry(*sinks), notifier=notifier)
+        sinks = [sink for sink in (recorder, live, observer) if sink is not None]
+        telemetry = TeeTelemetry(*sinks)
+        loop = ControlLoop(config, assembly.pose_source, assembly.actuator,
+                           recording_planned_path(assembly.reference_factory, telemetry),
+                           telemetry=telemetry, notifier=notifier)
         for signum in (signal.SIGTERM, signal.SIGINT):  # from now on a signal is a smooth stop
             event_loop.add_signal_handler(signum, loop.request_stop, signal.Signals(signum).name)
         log.info("neurotrack running: config %s; pose from %s, actuator %s", source, assembly.pose_source.name,
@@ -226,8 +266,9 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
         lag_max_ms = max((values.get("rx_lag_max_ms", 0) for values in counters.values()), default=None)
         receive_lag = {} if lag_max_ms is None or not any("rx_lag_max_ms" in v for v in counters.values()) else {
             "receive_lag_max_s": lag_max_ms / 1000.0, "receive_lag_limit_s": config.can.max_receive_lag_s}
-        if recorder is not None:
-            recorder.write("/summary", {"ended_by": summary.ended_by, "exit_code": summary.exit_code,
+        for sink in (recorder, live):
+            if sink is not None:
+                sink.write("/summary", {"ended_by": summary.ended_by, "exit_code": summary.exit_code,
                                         "failsafes": summary.failsafes, "overruns": summary.overruns,
                                         "cycles": summary.cycles, "counters": counters, **receive_lag,
                                         **(summary.metrics or {})})
@@ -236,6 +277,38 @@ async def run_daemon(config: DaemonConfig, base_dir: Path, config_text: str, sou
         print(f"  CAN receive lag (kernel timestamp to handling): max {lag_max_ms} ms, "
               f"limit {config.can.max_receive_lag_s * 1000:.0f} ms (mean over half a second)")
     return summary
+
+
+def config_metadata(text: str, source: str, rover: Any) -> dict[str, str]:
+    """The ``neurotrack.config`` record: the config as given, and the wheel geometry the review needs."""
+    return {"yaml": text, "source": source, "wheel_radius_m": repr(rover.wheel_radius_m),
+            "track_width_m": repr(rover.track_width_m)}
+
+
+def fan_out(taps: list[Any]) -> Any:
+    """One raw-traffic tap feeding several (None for none)."""
+    if not taps:
+        return None
+    if len(taps) == 1:
+        return taps[0]
+
+    def tap(topic: str, message: dict[str, Any]) -> None:
+        for each in taps:
+            each(topic, message)
+
+    return tap
+
+
+def recording_planned_path(factory: Any, telemetry: Any) -> Any:
+    """The reference factory, writing the path it made on ``/path/planned`` (local_ned) first."""
+    from service.recording.channels import TOPIC_PLANNED_PATH, planned_path_message, planned_path_points
+
+    async def reference(robot: Any) -> Any:
+        made = await factory(robot)
+        telemetry.write(TOPIC_PLANNED_PATH, planned_path_message(planned_path_points(made), time.time_ns()))
+        return made
+
+    return reference
 
 
 def embedded_simulator(config: DaemonConfig, base_dir: Path, faults: Sequence[Any] = ()) -> Any:
@@ -257,6 +330,9 @@ def embedded_simulator(config: DaemonConfig, base_dir: Path, faults: Sequence[An
 
 def _print_run_summary(summary: Any, counters: dict[str, dict[str, int]], recorder: Any) -> None:
     print(f"run ended: {summary.ended_by} (exit code {summary.exit_code})")
+    if recorder is not None and recorder.stats().messages_dropped:
+        print(f"  DROPPED: the recorder dropped {recorder.stats().messages_dropped} message(s): the log is not "
+              "every record (neurotrack review shows where)")
     for cause in summary.failsafes:
         print(f"  failsafe: {cause}")
     print(f"  control cycles {summary.cycles}, deadline overruns {summary.overruns}")
@@ -371,6 +447,10 @@ def build_parser() -> argparse.ArgumentParser:
     run = verbs.add_parser("run", help="the daemon (default: the embedded simulated rover demo)")
     run.add_argument("--config", type=Path, default=None, help="a daemon YAML config (default: the embedded demo)")
     run.add_argument("--no-record", action="store_true", help="do not record to MCAP")
+    run.add_argument("--no-live", action="store_true", help="do not serve the live view (Foxglove WebSocket)")
+    run.add_argument("--live", metavar="HOST:PORT", default=None,
+                     help="serve the live view on this address (default: the config's live.host and live.port, "
+                          "127.0.0.1:8765)")
     run.set_defaults(func=cmd_run)
 
     check = verbs.add_parser("check", help="check a daemon config, its path and its DBC without opening a device")
