@@ -12,7 +12,7 @@ VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.neurotrack-installed
 VM_DEBS := qemu-system-x86 linux-image-amd64 busybox-static can-utils iproute2 kmod
 
-.PHONY: setup run test lint typecheck unit vcan vm-setup bench mutation clean-venv
+.PHONY: setup run test test-tools lint typecheck unit vcan vm-setup bench mutation clean-venv
 
 setup: $(STAMP)
 
@@ -38,7 +38,14 @@ $(STAMP): pyproject.toml
 run: setup
 	$(VPY) -m service.cli run  # the `neurotrack` command: .venv/bin/neurotrack run
 
-test: setup lint typecheck unit vcan
+test: setup test-tools lint typecheck unit vcan
+
+# The unit's tests check it with systemd-analyze (security exposure, verify); as root the
+# Debian package that has it is installed here, otherwise those tests skip and say why.
+test-tools:
+	@command -v systemd-analyze >/dev/null || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null \
+	  && { echo "installing systemd (for systemd-analyze)"; export DEBIAN_FRONTEND=noninteractive; \
+	       apt-get update -qq && apt-get install -y -qq --no-install-recommends systemd >/dev/null; }; } || true
 
 lint: setup
 	$(VPY) -m ruff check service drivers sim tests bench
