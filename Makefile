@@ -12,7 +12,7 @@ VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.neurotrack-installed
 VM_DEBS := qemu-system-x86 linux-image-amd64 busybox-static can-utils iproute2 kmod
 
-.PHONY: setup run test lint typecheck unit vcan vm-setup bench clean-venv
+.PHONY: setup run test test-tools lint typecheck unit vcan vm-setup bench mutation clean-venv
 
 setup: $(STAMP)
 
@@ -38,7 +38,14 @@ $(STAMP): pyproject.toml
 run: setup
 	$(VPY) -m service.cli run  # the `neurotrack` command: .venv/bin/neurotrack run
 
-test: setup lint typecheck unit vcan
+test: setup test-tools lint typecheck unit vcan
+
+# The unit's tests check it with systemd-analyze (security exposure, verify); as root the
+# Debian package that has it is installed here, otherwise those tests skip and say why.
+test-tools:
+	@command -v systemd-analyze >/dev/null || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null \
+	  && { echo "installing systemd (for systemd-analyze)"; export DEBIAN_FRONTEND=noninteractive; \
+	       apt-get update -qq && apt-get install -y -qq --no-install-recommends systemd >/dev/null; }; } || true
 
 lint: setup
 	$(VPY) -m ruff check service drivers sim tests bench
@@ -64,10 +71,20 @@ vm-setup:
 	  export DEBIAN_FRONTEND=noninteractive; apt-get update -qq && apt-get install -y -qq $(VM_DEBS) >/dev/null; fi
 	@test -x $(VENV)/bin/vng || $(VPY) -m pip install --quiet --disable-pip-version-check -e '.[vcan]'
 
+# Mutation testing of the tracking core (service/tracking/, every module in it): one mutant at
+# a time, the core's tests with pytest -x; prints the score per module and the surviving
+# mutants, and fails below 95 %. Not part of `make test` (it takes minutes); run it before a
+# change to the core lands. `make mutation MODULES="metrics paths"` for some modules only.
+mutation: setup
+	$(VPY) tests/mutation/mutate.py --fail-under 95 $(MODULES)
+
 bench: setup
 	$(VPY) bench/bench_tracker.py
 	$(VPY) bench/bench_recorder.py
 	$(VPY) bench/bench_daemon.py
+	$(VPY) bench/bench_paths.py
+	$(VPY) bench/bench_live.py
+	$(VPY) bench/bench_review.py  # writes and reviews a 1 GB log: about 20 minutes
 
 clean-venv:
 	rm -rf $(VENV)

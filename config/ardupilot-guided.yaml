@@ -6,10 +6,13 @@ rover:
   track_width_m: 0.5
   limits: {max_speed_mps: 1.5, max_turn_rate_radps: 1.5, max_wheel_speed_mps: 2.0, max_accel_mps2: 1.0,
            max_ang_accel_radps2: 2.0}
+  # ArduPilot's speed and turn-rate controllers follow a guided target with about this lag.
+  actuator_lag_s: 0.25
 control:
   rate_hz: 20   # the autopilot streams pose at up to 40 Hz
   controller: {kind: discrete}
-  path: {kind: mission, v0_mps: 1.0, tau_s: 0.5, tau2_m: 0.5}
+  path: {kind: mission, v0_mps: 1.0, tau_s: 0.5}
+  goal_tolerance_m: 0.05
 pose_source: {kind: mavlink}
 actuator: {kind: mavlink}
 mavlink:
@@ -18,6 +21,9 @@ mavlink:
   stream_rate_hz: 20
   set_guided_and_arm: false   # wait for the pilot to switch to GUIDED and arm
   hold_on_stop: true
+  # On a shared network, sign (see the README, "MAVLink on a shared field network"):
+  # signing_key_file: /etc/neurotrack/mavlink.key   # chmod 600, owned by the daemon's user
+  # peer_address: 192.168.1.10:14550                # the vehicle's own address, if it is fixed
 failsafe:
   pose_stale_s: 0.5
   startup_timeout_s: 120

@@ -18,7 +18,8 @@ from service.tracking.types import PoseSample, Twist2D
 
 @dataclass(frozen=True)
 class Ending:
-    """Why tracking ended: ``kind`` is finished, stop_request, failsafe or takeover."""
+    """Why tracking ended: ``kind`` is finished, stop_request, failsafe, takeover or internal
+    (an exception from a part of the daemon)."""
 
     cause: str
     kind: str
@@ -41,6 +42,8 @@ class FailsafeMonitor:
             # Both are named when both are up (an autopilot reboot is also a mode change).
             causes = [f"{self.pose_source.name}: {pose_fault.cause}" if pose_fault else "",
                       f"{self.actuator.name}: {actuator_fault.cause}" if actuator_fault else ""]
+            if pose_fault is not None and actuator_fault is not None and pose_fault.cause == actuator_fault.cause:
+                causes = [f"{self.pose_source.name} and {self.actuator.name}: {pose_fault.cause}"]  # one link
             takeover = actuator_fault is not None and actuator_fault.takeover
             return Ending("; ".join(c for c in causes if c), "takeover" if takeover else "failsafe")
         if sample is None:
@@ -56,6 +59,11 @@ class FailsafeMonitor:
         if failed is not None and self.config.recorder.stop_on_error:
             return Ending(f"recorder failed: {failed}", "failsafe")
         return None
+
+    def pose_held(self, now: float, sample: PoseSample) -> bool:
+        """The pose is older than ``pose_hold_s`` (but not yet stale): no command may be
+        computed from it; the loop ramps toward zero until a new one comes."""
+        return now - sample.measured_monotonic_s > self.config.failsafe.pose_hold_s
 
     def wheels_not_following(self, now: float) -> str | None:
         """Why a wheel is not following its command (off by more than the tolerance for longer than the

@@ -13,9 +13,16 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from drivers.interfaces import Actuator, Link, PoseSource, RawTap
-from service.config import DaemonConfig, MissionReference, build_reference, resolve_path
+from service.config import (
+    ConfigError,
+    DaemonConfig,
+    MissionReference,
+    build_reference,
+    build_waypoint_path,
+    resolve_path,
+)
 from service.runtime import ReferenceFactory
-from service.tracking.paths import Reference, WaypointPath
+from service.tracking.paths import Reference
 from service.tracking.types import Pose2D
 
 if TYPE_CHECKING:  # the MAVLink driver is imported only when a MAVLink kind is chosen
@@ -46,25 +53,73 @@ def _odrive_link(config: DaemonConfig, base_dir: Path, tap: RawTap | None) -> Li
         gear_ratio=can.gear_ratio, heartbeat_timeout_s=can.heartbeat_timeout_s, tap=tap)
 
 
-def _mavlink_link(config: DaemonConfig, tap: RawTap | None) -> Link:
+def _mavlink_link(config: DaemonConfig, base_dir: Path, tap: RawTap | None) -> Link:
     from drivers.mavlink import MavlinkLink
+    from drivers.mavlink.signing import load_key
 
     mav = config.mavlink
+    key = load_key(resolve_path(mav.signing_key_file, base_dir)) if mav.signing_key_file else None
     return MavlinkLink(endpoint=mav.endpoint, source_system=mav.source_system,
                        source_component=mav.source_component, target_system=mav.target_system,
-                       target_component=mav.target_component, tap=tap)
+                       target_component=mav.target_component, tap=tap, signing_key=key,
+                       signing_link_id=mav.signing_link_id, peer_address=mav.peer(),
+                       rebind_after_silence_s=mav.rebind_after_silence_s, link_lost_s=link_lost_s(config))
 
 
-def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) -> Assembly:
-    """The links and roles the config asks for; the reference is checked now
-    (a bad waypoint file fails before any device is touched)."""
+def link_lost_s(config: DaemonConfig) -> float:
+    """How long the MAVLink link may be silent before it counts as lost (see MavlinkConfig.link_lost_s)."""
+    if config.mavlink.link_lost_s is not None:
+        return config.mavlink.link_lost_s
+    if config.pose_source.kind == "mavlink":
+        return 0.8 * config.failsafe.pose_stale_s
+    return config.mavlink.heartbeat_timeout_s
+
+
+def needs_can(config: DaemonConfig) -> bool:
+    return config.pose_source.kind == "wheel_odometry" or config.actuator.kind == "odrive"
+
+
+def _first_line(text: str, limit: int = 240) -> str:
+    line = text.strip().splitlines()[0] if text.strip() else text
+    line = line.encode("ascii", "backslashreplace").decode("ascii")  # a garbage file's bytes, shown as escapes
+    return line if len(line) <= limit else line[:limit] + "..."
+
+
+def preflight(config: DaemonConfig, base_dir: Path, source: str) -> Reference | None:
+    """Everything in a config that can be checked without a device, checked now: the path
+    (waypoint files, expressions over their whole domain) and the DBC. Raises a one-line
+    :class:`ConfigError` naming the config file, the field and what is wrong. Returns the
+    path's reference (None for a mission, which comes from the autopilot)."""
+    reference: Reference | None = None
+    path = config.control.path
+    if not isinstance(path, MissionReference):
+        try:
+            reference = build_reference(path, base_dir, config.rover)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: control.path: {exc}") from None
+        except (ValueError, ArithmeticError) as exc:  # the path's own checks, an expression refused
+            raise ConfigError(f"{source}: control.path: {_first_line(str(exc))}") from None
+    if needs_can(config):
+        from drivers.interfaces import DriverInitError
+        from drivers.odrive.codec import CanSimpleCodec
+
+        try:
+            CanSimpleCodec.load(resolve_path(config.can.dbc, base_dir))
+        except DriverInitError as exc:
+            raise ConfigError(f"{source}: can.dbc: {_first_line(str(exc))}") from None
+    return reference
+
+
+def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None, *,
+             reference: Reference | None = None) -> Assembly:
+    """The links and roles the config asks for. ``reference`` is the one :func:`preflight`
+    built (built here when not given)."""
     links: dict[str, Link] = {}
-    needs_can = config.pose_source.kind == "wheel_odometry" or config.actuator.kind == "odrive"
     needs_mavlink = "mavlink" in (config.pose_source.kind, config.actuator.kind)
-    if needs_can:
+    if needs_can(config):
         links["can"] = _odrive_link(config, base_dir, tap)
     if needs_mavlink:
-        links["mavlink"] = _mavlink_link(config, tap)
+        links["mavlink"] = _mavlink_link(config, base_dir, tap)
 
     mavlink_link: MavlinkLink | None = None
     if needs_mavlink:
@@ -73,6 +128,14 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
         link = links["mavlink"]
         assert isinstance(link, MavlinkLink)
         mavlink_link = link
+
+    start_frame = None
+    if config.pose_source.kind == "mavlink":
+        from drivers.ardupilot.mission import StartFrame
+
+        assert mavlink_link is not None
+        start_frame = StartFrame(mavlink_link, take_new=config.mavlink.after_reboot == "take_new",
+                                 timeout_s=config.mavlink.mission_timeout_s, retries=config.mavlink.mission_retries)
 
     pose_source: PoseSource
     if config.pose_source.kind == "wheel_odometry":
@@ -89,9 +152,14 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
         from drivers.ardupilot import AutopilotPose
 
         assert mavlink_link is not None
+        # EKF_STATUS_REPORT doubles as the link's pulse when the pose streams stop: at three or more
+        # per link_lost_s, silence of everything means the link, and a pose alone stopping is a stale pose.
         pose_source = AutopilotPose(mavlink_link, stream_rate_hz=config.mavlink.stream_rate_hz,
                                     command_timeout_s=config.mavlink.command_timeout_s,
-                                    command_retries=config.mavlink.command_retries)
+                                    command_retries=config.mavlink.command_retries,
+                                    ekf_status_rate_hz=max(2.0, 3.0 / link_lost_s(config)),
+                                    min_stream_rate_hz=config.mavlink.min_stream_rate_hz,
+                                    after_reboot=start_frame.changes if start_frame is not None else None)
 
     actuator: Actuator
     if config.actuator.kind == "odrive":
@@ -99,7 +167,8 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
 
         can_link = links["can"]
         assert isinstance(can_link, OdriveCanLink)
-        actuator = OdriveWheels(can_link, arm_timeout_s=config.can.arm_timeout_s)
+        actuator = OdriveWheels(can_link, arm_timeout_s=config.can.arm_timeout_s,
+                                max_receive_lag_s=config.can.max_receive_lag_s)
     else:
         from drivers.ardupilot import GuidedVelocity
 
@@ -115,22 +184,37 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None) ->
         mission_link: MavlinkLink = mavlink_link
 
         async def mission_reference(robot: Pose2D) -> Reference:
-            from drivers.ardupilot import download_mission, mission_to_local_polyline
+            from drivers.ardupilot import download_mission, read_origin, waypoints_to_local
 
             mav = config.mavlink
             items = await download_mission(mission_link, timeout_s=mav.mission_timeout_s, retries=mav.mission_retries)
-            points = await mission_to_local_polyline(mission_link, items)
+            origin = await read_origin(mission_link)
+            log.info("mission: origin %.7f, %.7f from %s", origin.lat_deg, origin.lon_deg, origin.source)
+            if start_frame is not None:
+                start_frame.remember(origin, items)
+            points = waypoints_to_local(items, origin)
             if path.start_from_robot:
                 points = [(robot.x_m, robot.y_m), *points]
             log.info("mission: %d waypoints -> a %d-point local polyline", len(items), len(points))
-            return WaypointPath(points, path.v0_mps, path.tau_s, path.tau2_m)
+            return build_waypoint_path(points, path, config.rover)
 
         factory: ReferenceFactory = mission_reference
     else:
-        reference = build_reference(path, base_dir)
+        fixed: Reference = (reference if reference is not None
+                            else build_reference(path, base_dir, config.rover))
 
         async def fixed_reference(robot: Pose2D) -> Reference:
-            return reference
+            if start_frame is not None and mavlink_link is not None:
+                # The path is in the autopilot's local frame: remember its origin, to see it move at a reboot.
+                from drivers.ardupilot import read_origin
+                from drivers.interfaces import DriverError
+
+                try:
+                    start_frame.remember(await read_origin(mavlink_link))
+                except DriverError as exc:
+                    log.warning("the autopilot's origin is unknown (%s): a new origin after a reboot will not be "
+                                "seen", exc)
+            return fixed
 
         factory = fixed_reference
     return Assembly(list(links.values()), pose_source, actuator, factory, dict(links))

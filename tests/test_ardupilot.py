@@ -48,8 +48,8 @@ async def eventually(condition: Callable[[], bool], what: str, timeout_s: float 
 
 
 @contextlib.asynccontextmanager
-async def running_link(endpoint: str) -> AsyncIterator[MavlinkLink]:
-    link = MavlinkLink(endpoint, 1, 191, 1, 1, heartbeat_period_s=0.2)
+async def running_link(endpoint: str, **options: Any) -> AsyncIterator[MavlinkLink]:
+    link = MavlinkLink(endpoint, 1, 191, 1, 1, heartbeat_period_s=0.2, **options)
     async with link:
         task = asyncio.create_task(link.run())
         try:
@@ -123,6 +123,40 @@ def test_pose_rates_are_requested_and_acked() -> None:
     run(main())
 
 
+def test_an_acked_but_capped_rate_is_measured_and_asked_for_again_at_what_arrives(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """As the real Rover 4.6 does: 50 Hz is ACCEPTED and 0.8 x SCHED_LOOP_RATE (here 20 Hz) arrives."""
+    async def main() -> None:
+        async with vehicle_and_link(sched_loop_rate_hz=25.0, accept_capped_rates=True) as (rover, link):
+            pose = AutopilotPose(link, stream_rate_hz=50.0, rate_measure_s=1.0, min_stream_rate_hz=2.0)
+            await eventually(lambda: pose.measured_rate_hz["ATTITUDE"] is not None, "a measured rate")
+            measured = pose.measured_rate_hz["LOCAL_POSITION_NED"]
+            assert measured is not None and 2.0 < measured < 0.9 * 50.0
+            granted = pose.granted_rate_hz["LOCAL_POSITION_NED"]
+            assert granted is not None and granted <= measured  # no longer believes 50 Hz
+            assert pose.fault() is None
+            interval_results = [r for c, r in rover.commands if c == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL]
+            assert mavlink.MAV_RESULT_DENIED not in interval_results
+
+    with caplog.at_level(logging.INFO, logger="drivers.ardupilot"):
+        run(main())
+    assert any("granted at 50.0 Hz but arrives at" in r.message for r in caplog.records)
+    assert any("LOCAL_POSITION_NED arrives at" in r.message and "asked 50.0 Hz" in r.message for r in caplog.records)
+
+
+def test_a_measured_rate_below_the_minimum_is_a_permanent_fault_naming_it() -> None:
+    async def main() -> None:
+        async with vehicle_and_link(sched_loop_rate_hz=25.0, accept_capped_rates=True) as (_, link):
+            pose = AutopilotPose(link, stream_rate_hz=50.0, rate_measure_s=1.0, min_stream_rate_hz=30.0)
+            await eventually(lambda: pose.fault() is not None and pose.fault().permanent,  # type: ignore[union-attr]
+                             "the rate fault")
+            fault = pose.fault()
+            assert fault is not None and "below the minimum of 30 Hz" in fault.cause
+            assert "mavlink.min_stream_rate_hz" in fault.cause
+
+    run(main())
+
+
 def test_a_refused_rate_steps_down_and_reports_the_granted_one(caplog: pytest.LogCaptureFixture) -> None:
     async def main() -> None:
         async with vehicle_and_link(sched_loop_rate_hz=50.0) as (rover, link):
@@ -165,6 +199,10 @@ async def raw_autopilot(link: MavlinkLink, sysid: int = 1) -> RawAutopilot:
     assert address is not None
     _, peer = await asyncio.get_running_loop().create_datagram_endpoint(
         lambda: RawAutopilot(sysid), remote_addr=address)
+    # The link takes traffic only from the address of the vehicle's first autopilot HEARTBEAT.
+    peer.send(peer.mav.heartbeat_encode(mavlink.MAV_TYPE_GROUND_ROVER, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                        0, 0, mavlink.MAV_STATE_STANDBY))
+    await eventually(lambda: link.peer_address is not None, "the link to bind")
     return peer
 
 
@@ -277,7 +315,8 @@ def test_autopilot_reboot_is_a_fault_until_the_pose_is_fresh_and_the_ekf_ready()
 
 def test_a_fast_reboot_is_seen_from_the_clock_falling_behind() -> None:
     async def main() -> None:
-        async with running_link("udpin:127.0.0.1:0") as link:
+        # The hand-made autopilot falls silent for a second: not a lost link here.
+        async with running_link("udpin:127.0.0.1:0", link_lost_s=5.0) as link:
             pose = AutopilotPose(link, reboot_clock_jump_s=0.5)
             ap = await raw_autopilot(link)
             ap.position(1000, 0.0, 0.0)
@@ -319,7 +358,8 @@ def test_a_rogue_vehicle_on_the_same_socket_is_never_the_pose() -> None:
                 assert pose.counters()["poses"] >= 10
                 assert all(abs(p.x_m) < 1e-3 for p in seen)
                 assert rogue.sent["LOCAL_POSITION_NED"] >= 10  # it was talking all along
-                assert link.counters()["rx_other_system"] >= 10
+                # From another address: dropped unread, whatever system it claims.
+                assert link.counters()["rx_other_address"] >= 10
                 assert rogue.received["COMMAND_LONG"] == 0     # and was never asked anything
 
     run(main())
@@ -427,7 +467,7 @@ def test_pilot_disarming_is_a_takeover_fault() -> None:
     run(main())
 
 
-def test_heartbeat_lost_is_a_fault() -> None:
+def test_heartbeat_lost_is_a_fault_named_as_the_lost_link() -> None:
     async def main() -> None:
         async with vehicle_and_link() as (rover, link):
             actuator = GuidedVelocity(link, set_guided_and_arm=True, heartbeat_timeout_s=1.0)
@@ -437,7 +477,9 @@ def test_heartbeat_lost_is_a_fault() -> None:
             rover.set_link_lost(True)
             await eventually(lambda: actuator.fault() is not None, "the heartbeat fault")
             fault = actuator.fault()
-            assert fault is not None and "heartbeat lost" in fault.cause and not fault.takeover
+            # Everything stopped, not only the heartbeat: the link is named, with its endpoint.
+            assert fault is not None and not fault.takeover
+            assert "MAVLink link lost: nothing valid from system 1" in fault.cause and "udpin:" in fault.cause
             await actuator.disarm()  # on a dead link: best effort, no exception
             rover.set_link_lost(False)
             await eventually(lambda: actuator.fault() is None, "the heartbeat to come back")
@@ -588,3 +630,45 @@ def test_polyline_skips_home_and_non_waypoints_with_a_log_line(caplog: pytest.Lo
     assert lines["mission: skipped 1 item(s): MAV_CMD_NAV_SPLINE_WAYPOINT"] == logging.WARNING
     assert lines["mission: skipped 1 item(s): NAV_WAYPOINT in frame MAV_FRAME_LOCAL_NED"] == logging.WARNING
     assert lines["mission: skipped 1 item(s): NAV_WAYPOINT at latitude 0, longitude 0"] == logging.WARNING
+
+
+# --- After a reboot: mission and origin read again and compared ------------------------------
+
+@pytest.mark.parametrize("change", ["nothing", "origin", "mission", "origin, take_new"])
+def test_after_a_reboot_mission_and_origin_are_compared_and_a_change_is_refused(change: str) -> None:
+    from drivers.ardupilot.mission import StartFrame
+    from sim.mavlink_vehicle import MissionWaypoint, offset_location_e7
+
+    async def main() -> None:
+        lat_e7, lon_e7 = VehicleSimOptions().origin_e7
+        mission = (MissionWaypoint(*offset_location_e7(lat_e7, lon_e7, 5.0, 0.0)),)
+        async with vehicle_and_link(mission=mission) as (rover, link):
+            frame = StartFrame(link, timeout_s=0.5, retries=4, take_new=change.endswith("take_new"))
+            pose = AutopilotPose(link, stream_rate_hz=10.0, after_reboot=frame.changes, rate_measure_s=0.5,
+                                 min_stream_rate_hz=1.0)
+            await eventually(lambda: pose.latest() is not None and pose.fault() is None, "a trusted pose")
+            frame.remember(await read_origin(link), await download_mission(link))
+            if change.startswith("origin"):
+                rover.plant.pose = Pose2D(3.0, 4.0, 0.0)  # the new EKF origin will be here, 5 m away
+            elif change == "mission":
+                rover.mission[1].x += 1000  # about 11 m north
+            rover.reboot(startup_delay_s=0.3)
+            await eventually(lambda: pose.counters()["reboots"] == 1, "the reboot to be seen")
+            if change in ("nothing", "origin, take_new"):
+                await eventually(lambda: pose.fault() is None and pose.latest() is not None,
+                                 "the pose trusted again", timeout_s=GUARD_S)
+                if change == "origin, take_new":
+                    assert frame.origin is not None and frame.origin == await read_origin(link)  # the new one
+                return
+            await eventually(lambda: pose.fault() is not None and pose.fault().permanent,  # type: ignore[union-attr]
+                             "the refusal")
+            fault = pose.fault()
+            assert fault is not None
+            if change == "origin":
+                assert "its origin moved 5.00 m" in fault.cause, fault.cause
+            else:
+                assert "its mission changed (item 1 was" in fault.cause, fault.cause
+            await asyncio.sleep(0.5)  # fresh poses keep coming: the refusal stays
+            assert pose.fault() is fault
+
+    run(main())

@@ -21,11 +21,22 @@ import ast
 import bisect
 import itertools
 import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 from service.tracking.control import desired_angular_velocity, desired_forward_velocity, start_ramp, stop_ramp
+from service.tracking.geometry import Polyline
+from service.tracking.speed_profile import (
+    CornerPiece,
+    ProfileLimits,
+    corner_speed_mps,
+    lead_factor,
+    planned_speed_mps,
+    smoothed_pieces,
+    smoothed_speed_mps,
+)
 from service.tracking.types import Pose2D, require_finite
 
 
@@ -142,31 +153,123 @@ _EXPRESSION_NAMES: dict[str, Any] = {
 _ALLOWED_NODES = (ast.Expression, ast.BinOp, ast.UnaryOp, ast.Call, ast.Name, ast.Load, ast.Constant,
                   ast.Add, ast.Sub, ast.Mult, ast.Div, ast.Pow, ast.Mod, ast.USub, ast.UAdd)
 
+#: Bounds of an expression: its text, its syntax tree, its numbers, its exponents, and the
+#: time its check over the whole domain may take. All arithmetic is in floats (an integer
+#: literal becomes a float), so nothing can grow beyond a float: ``9**9**9`` overflows at
+#: once instead of computing a number with 370 million digits.
+EXPRESSION_MAX_CHARS = 1000
+EXPRESSION_MAX_NODES = 300
+EXPRESSION_MAX_CONSTANT = 1e12
+EXPRESSION_MAX_EXPONENT = 64.0
+EXPRESSION_CHECK_MAX_S = 2.0
+#: Points at which an expression is checked finite over its domain at load.
+EXPRESSION_CHECK_POINTS = 2001
+
+
+class ExpressionError(ValueError):
+    """An expression that is refused at load, or that fails when evaluated."""
+
+
+def _bounded_pow(base: float, exponent: float) -> float:
+    if not abs(exponent) <= EXPRESSION_MAX_EXPONENT:
+        raise ExpressionError(f"exponent {exponent!r} is beyond +-{EXPRESSION_MAX_EXPONENT:g}")
+    return math.pow(base, exponent)
+
+
+class _FloatArithmetic(ast.NodeTransformer):
+    """Integer literals to floats, ``a ** b`` to a bounded float power."""
+
+    def visit_Constant(self, node: ast.Constant) -> ast.AST:
+        value = node.value
+        assert isinstance(value, int | float)  # compile_expression refused every other constant
+        return ast.copy_location(ast.Constant(float(value)), node)
+
+    def visit_BinOp(self, node: ast.BinOp) -> ast.AST:
+        self.generic_visit(node)
+        if isinstance(node.op, ast.Pow):
+            call = ast.Call(func=ast.Name("_pow", ast.Load()), args=[node.left, node.right], keywords=[])
+            return ast.copy_location(call, node)
+        return node
+
 
 def compile_expression(text: str, where: str) -> Callable[[float], float]:
     """Compile a math expression in ``u`` (e.g. ``"2*sin(0.5*u)"``) into a function.
 
-    Only arithmetic, numbers, ``u`` and the functions of :mod:`math` listed in
-    ``_EXPRESSION_NAMES`` are allowed; anything else is refused, naming ``where``.
+    Only real-valued arithmetic (``+ - * / % **``), numbers, ``u`` and the functions of
+    :mod:`math` listed in ``_EXPRESSION_NAMES`` are allowed: no strings or bytes, no
+    attributes, subscripts, lambdas or other names; the text, the tree, the numbers and
+    the exponents are bounded (``EXPRESSION_MAX_*``). Anything else is refused with an
+    :class:`ExpressionError` naming ``where``. The function raises an
+    :class:`ExpressionError` naming ``where`` and ``u`` if its value is not a finite
+    number (an overflow, a math domain error, a division by zero).
     """
+    if not isinstance(text, str):
+        raise ExpressionError(f"{where}: an expression is text, got {type(text).__name__}")
+    if len(text) > EXPRESSION_MAX_CHARS:
+        raise ExpressionError(f"{where}: expression of {len(text)} characters; the limit is {EXPRESSION_MAX_CHARS}")
     try:
         tree = ast.parse(text, mode="eval")
     except SyntaxError as exc:
-        raise ValueError(f"{where}: not a valid expression {text!r}: {exc.msg}") from None
-    for node in ast.walk(tree):
+        raise ExpressionError(f"{where}: not a valid expression {text!r}: {exc.msg}") from None
+    except (ValueError, MemoryError, RecursionError) as exc:  # NUL bytes, absurd nesting
+        raise ExpressionError(f"{where}: not a valid expression: {exc}") from None
+    nodes = list(ast.walk(tree))
+    if len(nodes) > EXPRESSION_MAX_NODES:
+        raise ExpressionError(f"{where}: expression has {len(nodes)} syntax nodes; the limit is "
+                              f"{EXPRESSION_MAX_NODES}")
+    for node in nodes:
         if not isinstance(node, _ALLOWED_NODES):
-            raise ValueError(f"{where}: {type(node).__name__} is not allowed in {text!r}")
+            raise ExpressionError(f"{where}: {type(node).__name__} is not allowed in {text!r}")
+        if isinstance(node, ast.Constant):
+            value = node.value
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ExpressionError(f"{where}: only real numbers are allowed, not {type(value).__name__} "
+                                      f"{value!r:.40} in {text!r:.80}")
+            if not abs(value) <= EXPRESSION_MAX_CONSTANT:
+                raise ExpressionError(f"{where}: number {value!r:.40} is beyond +-{EXPRESSION_MAX_CONSTANT:g}")
         if isinstance(node, ast.Name) and node.id != "u" and node.id not in _EXPRESSION_NAMES:
-            raise ValueError(f"{where}: unknown name {node.id!r} in {text!r} (use u and math functions)")
-        if isinstance(node, ast.Call) and not isinstance(node.func, ast.Name):
-            raise ValueError(f"{where}: only plain function calls are allowed in {text!r}")
+            raise ExpressionError(f"{where}: unknown name {node.id!r} in {text!r} (use u and math functions)")
+        if isinstance(node, ast.Call) and (not isinstance(node.func, ast.Name) or node.keywords):
+            raise ExpressionError(f"{where}: only plain function calls are allowed in {text!r}")
+    tree = ast.fix_missing_locations(_FloatArithmetic().visit(tree))
     code = compile(tree, where, "eval")
+    names: dict[str, Any] = {**_EXPRESSION_NAMES, "_pow": _bounded_pow}
 
     def evaluate(u: float) -> float:
-        return float(eval(code, {"__builtins__": {}}, {**_EXPRESSION_NAMES, "u": u}))
+        try:
+            value = eval(code, {"__builtins__": {}}, {**names, "u": float(u)})
+        except ExpressionError as exc:
+            raise ExpressionError(f"{where}: at u = {u:.6g}: {exc}") from None
+        except (ArithmeticError, ValueError, TypeError) as exc:  # overflow, math domain, wrong arity
+            raise ExpressionError(f"{where}: at u = {u:.6g}: {text!r} fails: {exc}") from None
+        if not (isinstance(value, float) and math.isfinite(value)):
+            raise ExpressionError(f"{where}: at u = {u:.6g}: {text!r} is {value!r}, not a finite number")
+        return value
 
-    evaluate(0.0)  # fail now, naming the expression, rather than mid-run
+    try:  # fail now, naming the expression, rather than mid-run (a curve starts at u = 0)
+        evaluate(0.0)
+    except (ArithmeticError, ValueError, TypeError) as exc:
+        raise ValueError(f"{where}: {text!r} cannot be evaluated at u = 0: {exc}") from None
     return evaluate
+
+
+def check_curve_finite(curve: Curve, u_end: float, where: str) -> None:
+    """Check the curve, its derivatives and its heading finite at ``EXPRESSION_CHECK_POINTS``
+    points of ``[0, u_end]``, within ``EXPRESSION_CHECK_MAX_S``; raise :class:`ExpressionError`
+    naming ``where`` and the first ``u`` where it is not."""
+    if not (math.isfinite(u_end) and u_end >= 0.0):
+        raise ExpressionError(f"{where}: the curve's domain [0, {u_end!r}] is not finite")
+    started = time.perf_counter()
+    count = EXPRESSION_CHECK_POINTS
+    for index in range(count):
+        u = u_end * index / (count - 1)
+        values = (*curve.position(u), *curve.derivatives(u))
+        if not all(math.isfinite(v) for v in values):
+            raise ExpressionError(f"{where}: not finite at u = {u:.6g} (position and derivatives {values})")
+        if time.perf_counter() - started > EXPRESSION_CHECK_MAX_S:
+            raise ExpressionError(f"{where}: evaluating the curve over u in [0, {u_end:.6g}] took more than "
+                                  f"{EXPRESSION_CHECK_MAX_S:g} s at {index} of {count} points: too costly to "
+                                  "run at the control rate")
 
 
 # --- time warp: start and stop ramps on a trajectory ------------------------------------
@@ -280,15 +383,21 @@ class WaypointPath:
     #: smoothed by the neurons like any other.
     END_SNAP_M = 0.01
 
+    #: The most points a path may have: more is refused with this number named.
+    MAX_POINTS = 1_000_000
+
     def __init__(self, points: Sequence[tuple[float, float]], v0_mps: float, tau_s: float, tau2_m: float) -> None:
+        """Linear in the number of points (one pass each for checks, segments and arc lengths)."""
         if len(points) < 2:
             raise ValueError(f"a waypoint path needs at least 2 points, got {len(points)}")
+        if len(points) > self.MAX_POINTS:
+            raise ValueError(f"a waypoint path has at most {self.MAX_POINTS} points, got {len(points)}")
         for index, (x, y) in enumerate(points):
             require_finite(f"waypoint {index}", "x_m y_m", x, y)
         segments = [(a, b) for a, b in itertools.pairwise(points) if math.dist(a, b) > 0.0]
         if not segments:
-            raise ValueError("a waypoint path needs two distinct points")
-        if not v0_mps > 0.0:
+            raise ValueError(f"a waypoint path needs two distinct points; all {len(points)} are at {points[0]}")
+        if not (math.isfinite(v0_mps) and v0_mps > 0.0):
             raise ValueError(f"waypoint path: v0_mps must be > 0, got {v0_mps}")
         self.points = [(float(x), float(y)) for x, y in points]
         self.v0_mps = v0_mps
@@ -296,12 +405,12 @@ class WaypointPath:
         self.tau2_m = tau2_m
         self._segments = segments
         self._lengths = [math.dist(a, b) for a, b in segments]
-        self._starts_m = [sum(self._lengths[:i]) for i in range(len(segments))]
+        self._starts_m = list(itertools.accumulate(self._lengths[:-1], initial=0.0))
         self._headings = [math.atan2(b[1] - a[1], b[0] - a[0]) for a, b in segments]
         #: Per segment: start point, unit direction, length, arc length at its start.
         self._geometry = [(a[0], a[1], (b[0] - a[0]) / length, (b[1] - a[1]) / length, length, start)
                           for (a, b), length, start in zip(segments, self._lengths, self._starts_m, strict=True)]
-        self.length_m = sum(self._lengths)
+        self.length_m = math.fsum(self._lengths)
         self.reset()
 
     def reset(self) -> None:
@@ -356,7 +465,11 @@ class WaypointPath:
         points += [end for _, end in self._segments[self._robot_segment:]]
         distinct = [p for i, p in enumerate(points) if i == 0 or math.dist(p, points[i - 1]) > 1e-3]
         if len(distinct) < 2:
-            distinct = [(robot.x_m, robot.y_m), self._segments[-1][1]]
+            # The rover is at the end: nothing is left. The last END_SNAP_M of the last
+            # segment ends where this path ends, with its heading, and its first sample
+            # is finished (the rover is within the snap distance of its end).
+            (end_x, end_y), (ux, uy) = self._segments[-1][1], self._geometry[-1][2:4]
+            distinct = [(end_x - self.END_SNAP_M * ux, end_y - self.END_SNAP_M * uy), (end_x, end_y)]
         return WaypointPath(distinct, self.v0_mps, self.tau_s, self.tau2_m)
 
     def sample(self, t_s: float, robot: Pose2D) -> DesiredState:
@@ -373,3 +486,125 @@ class WaypointPath:
         self._v_r = self.ramped_speed(t_s)
         finished = self.s_d_m >= self.length_m
         return DesiredState(self.pose_at(self.s_d_m), self._v_r, 0.0, finished, self.length_m - self.s_d_m)
+
+
+class PlannedWaypointPath(WaypointPath):
+    """A waypoint path whose desired posture respects the rover (an extension of section V,
+    see :mod:`service.tracking.speed_profile`): corners become arcs within
+    ``corner_tolerance_m``, ``v_r`` is planned from the rover's limits and lag, ``w_d = v_r kappa``.
+
+    The desired point's progress follows the rover's: it never falls behind the rover's closest
+    point on the smoothed path, its lead over it is at most ``max_lead_m``, and beyond
+    ``free_lead_m`` it slows (:func:`service.tracking.speed_profile.lead_factor`), so a rover that
+    lags (a slow actuator, a slope, a wheel slipping) is waited for rather than left behind.
+    The posture fed to (3) and the ``v_r, w_d`` fed to (27)-(28) are the only change.
+    """
+
+    kind = "waypoints"
+
+    def __init__(self, points: Sequence[tuple[float, float]], v0_mps: float, tau_s: float,
+                 limits: ProfileLimits, free_lead_m: float | None = None, max_lead_m: float | None = None) -> None:
+        super().__init__(points, v0_mps, tau_s, tau2_m=0.0)
+        self.limits = limits
+        self.polyline = Polyline(self.points)
+        self.pieces = smoothed_pieces(self.polyline, limits)
+        self.smooth_length_m = self.pieces[-1].s_end_m
+        self.caps_mps = [corner_speed_mps(p.kappa_radpm, limits) for p in self.pieces]
+        # A rover that lags by T trails its desired point by about v0 T at cruise: that much is free.
+        lag_lead_m = 0.2 + limits.max_speed_mps * limits.actuator_lag_s
+        self.free_lead_m = free_lead_m if free_lead_m is not None else lag_lead_m
+        self.max_lead_m = max_lead_m if max_lead_m is not None else self.free_lead_m + 0.4
+        self.reset()
+
+    def reset(self) -> None:
+        super().reset()
+        self._piece = 0
+        self._robot_piece = 0
+        self._kappa = 0.0
+
+    def _piece_of(self, s_m: float, hint: int) -> int:
+        index = min(max(hint, 0), len(self.pieces) - 1)
+        while index + 1 < len(self.pieces) and self.pieces[index].s_end_m <= s_m:
+            index += 1
+        while index > 0 and self.pieces[index].s_start_m > s_m:
+            index -= 1
+        return index
+
+    def smooth_pose_at(self, s_m: float) -> tuple[Pose2D, float]:
+        """The posture on the smoothed path at arc length ``s_m``, and its curvature there."""
+        s_m = min(max(s_m, 0.0), self.smooth_length_m)
+        self._piece = self._piece_of(s_m, self._piece)
+        piece = self.pieces[self._piece]
+        x, y, theta = piece.pose_at(s_m - piece.s_start_m)
+        kappa = piece.kappa_at(s_m - piece.s_start_m) if isinstance(piece, CornerPiece) else piece.kappa_radpm
+        return Pose2D(x, y, theta), kappa
+
+    def _project_robot_smooth(self, robot: Pose2D) -> None:
+        """The robot's closest point on the smoothed path, searched from its last piece on to
+        the one the desired point is in (a path that crosses itself is followed in order)."""
+        last = self._piece_of(self.s_d_m, self._piece)
+        best_sq, best_s, best_index = math.inf, self.s_robot_m, self._robot_piece
+        for index in range(self._robot_piece, max(last, self._robot_piece) + 1):
+            piece = self.pieces[index]
+            along = piece.closest_along_m(robot.x_m, robot.y_m)
+            x, y, _ = piece.pose_at(along)
+            distance_sq = (robot.x_m - x) ** 2 + (robot.y_m - y) ** 2
+            if distance_sq < best_sq:
+                best_sq, best_s, best_index = distance_sq, piece.s_start_m + along, index
+        self.s_robot_m, self._robot_piece = max(best_s, self.s_robot_m), best_index
+
+    def planned_speed(self, s_m: float) -> float:
+        return planned_speed_mps(s_m, self.pieces, self.caps_mps, self.smooth_length_m, self.limits)
+
+    def remaining_from(self, robot: Pose2D) -> WaypointPath:
+        rest = super().remaining_from(robot)
+        return PlannedWaypointPath(rest.points, self.v0_mps, self.tau_s, self.limits, self.free_lead_m, self.max_lead_m)
+
+    def sample(self, t_s: float, robot: Pose2D) -> DesiredState:
+        dt_s = 0.0 if self._last_t_s is None else max(t_s - self._last_t_s, 0.0)
+        self._last_t_s = t_s
+        length = self.smooth_length_m
+        # The desired point moves on at the speed it had (explicit step), never behind the rover's
+        # closest point and never more than max_lead_m ahead of it.
+        self.s_d_m = min(length, self.s_d_m + self._v_r * dt_s)
+        self._project_robot_smooth(robot)
+        self.s_d_m = min(max(self.s_d_m, self.s_robot_m), self.s_robot_m + self.max_lead_m, length)
+        if min(length - self.s_d_m, length - self.s_robot_m) < self.END_SNAP_M:
+            self.s_d_m = length
+        lead = self.s_d_m - self.s_robot_m
+        # Speed and curvature are smoothed by a first-order lag and taken as far ahead as the lag
+        # delays them (the desired point's travel over smoothing_s).
+        smoothing_s = self.limits.speed_smoothing_s
+        ahead_m = min(self.s_d_m + self._v_r * smoothing_s, length)
+        # (Ahead for a slowing, not for a speeding up: the rover leaves a corner's curve first.)
+        target = (min(self.planned_speed(ahead_m), self.planned_speed(self.s_d_m)) * start_ramp(t_s, self.tau_s)
+                  * lead_factor(lead, self.free_lead_m, self.max_lead_m))
+        self._v_r = smoothed_speed_mps(self._v_r, target, dt_s, smoothing_s)
+        # w_d = v_r kappa, kappa taken the actuator's lag ahead: the rover turns when the posture does.
+        _, self._kappa = self.smooth_pose_at(min(self.s_d_m + self._v_r * self.limits.actuator_lag_s, length))
+        pose, _ = self.smooth_pose_at(self.s_d_m)
+        finished = self.s_d_m >= length
+        return DesiredState(pose, self._v_r, self._v_r * self._kappa, finished, length - self.s_d_m)
+
+
+def reference_path(reference: Reference, spacing_m: float = 0.05) -> Polyline | None:
+    """The path a reference runs along, as a polyline: a waypoint path's own vertices; a
+    trajectory's curve sampled every ``spacing_m`` or so up to its end. None for an endless
+    trajectory (it has no path to measure against)."""
+    if isinstance(reference, WaypointPath):
+        return Polyline(reference.points)
+    if isinstance(reference, Trajectory) and reference.warp.duration_s is not None:
+        u_end = reference.warp.u(reference.warp.duration_s)
+        # The curve's speed per unit u bounds the spacing: sample finely, then drop near-duplicates.
+        n = 2000
+        points = [reference.curve.position(u_end * i / n) for i in range(n + 1)]
+        kept = [points[0]]
+        for point in points[1:-1]:
+            if math.dist(point, kept[-1]) >= spacing_m:
+                kept.append(point)
+        kept.append(points[-1])
+        try:
+            return Polyline(kept)
+        except ValueError:
+            return None
+    return None
