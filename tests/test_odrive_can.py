@@ -635,3 +635,17 @@ def test_a_rebooted_axis_is_a_fault_and_odometry_declares_the_pose_lost_instead_
             assert r.odometry.fault() is not None
 
     run(scenario())
+
+
+def test_each_new_pose_is_announced_once_to_the_control_loop() -> None:
+    async def scenario() -> None:
+        async with rig() as r:
+            announced: list[object] = []
+            r.odometry.on_new_sample(lambda: announced.append(r.odometry.latest()))
+            await wait_until(lambda: len(announced) >= 5, "five poses announced")
+            # Announced after the sample changed, once per sample: each is a new one, the last the newest.
+            assert all(sample is not None for sample in announced)
+            assert len({id(sample) for sample in announced}) == len(announced)
+            assert announced[-1] is r.odometry.latest()
+
+    asyncio.run(scenario())

@@ -156,3 +156,4 @@ class WheelOdometry(PoseSource):
             measured_monotonic_s=max(left.t_s, right.t_s),
             source=self.name,
         )
+        self._announce_sample()
