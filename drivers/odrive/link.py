@@ -42,6 +42,7 @@ import contextlib
 import errno
 import logging
 import math
+import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -99,6 +100,8 @@ COUNTER_NAMES: tuple[str, ...] = (
     "rx_lag_max_ms",
 )
 
+#: Frames handled per receive callback at most, so that a flood cannot hold the event loop.
+RX_BATCH = 64
 #: The receive lag is averaged over windows this long.
 RECEIVE_LAG_WINDOW_S = 0.5
 #: Consecutive failed sends (other than a full buffer) that mark the link down.
@@ -204,19 +207,6 @@ class RateLimitedLog:
         logger.log(level, message, *args, exc_info=exc_info)
 
 
-class _NotifierErrorListener(can.Listener):
-    """Receives the receive thread's exception (python-can calls ``on_error``)."""
-
-    def __init__(self, on_error: Callable[[Exception], None]) -> None:
-        self._on_error = on_error
-
-    def on_message_received(self, msg: can.Message) -> None:
-        return None
-
-    def on_error(self, exc: Exception) -> None:
-        self._on_error(exc)
-
-
 def _is_buffer_full(exc: can.CanError) -> bool:
     code = getattr(exc, "error_code", None)
     return code in (None, errno.ENOBUFS, errno.EAGAIN)
@@ -270,9 +260,10 @@ class OdriveCanLink(Link):
         self._by_node: dict[int, _AxisRecord] = {a.config.node_id: a for a in self._axes.values()}
         self._codec: CanSimpleCodec | None = None
         self._bus: can.BusABC | None = None
-        self._notifier: can.Notifier | None = None
-        self._notifier_threaded = False
-        self._reader: can.AsyncBufferedReader | None = None
+        #: For interfaces without a file descriptor (virtual, most USB adapters): the receive thread.
+        self._rx_thread: threading.Thread | None = None
+        self._rx_stop = threading.Event()
+        self._closed: asyncio.Event | None = None
         self._counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
         self._estimate_listeners: list[EstimateListener] = []
         self._waiters: list[asyncio.Future[None]] = []
@@ -346,17 +337,19 @@ class OdriveCanLink(Link):
         self._opened_monotonic_s = time.monotonic()
         self._receive_failed = None
         loop = asyncio.get_running_loop()
-        self._reader = can.AsyncBufferedReader()
-        self._notifier_threaded = not _has_fileno(bus)
-        if self._notifier_threaded:
-            self._notifier = can.Notifier(
-                bus, [self._reader, _NotifierErrorListener(self._on_receive_error)], timeout=0.1, loop=loop
-            )
-        else:
+        self._closed = asyncio.Event()
+        # Frames are handled in the receive callback itself, a batch at a time: no queue and no task
+        # switch per frame.
+        if _has_fileno(bus):
             # Our own reader on the socket rather than python-can's: its reader lets a receive
             # error (ENETDOWN when the interface goes down) escape to the event loop unseen.
             self._reader_fd = int(bus.fileno())
             loop.add_reader(self._reader_fd, self._on_readable)
+        else:
+            self._rx_stop.clear()
+            self._rx_thread = threading.Thread(target=self._receive_thread, args=(bus, loop),
+                                               name=f"can-rx {self.channel}", daemon=True)
+            self._rx_thread.start()
         logger.info(
             "CAN %s/%s open: left node %d (direction %+d), right node %d (direction %+d), gear %.4g",
             self.interface,
@@ -369,27 +362,22 @@ class OdriveCanLink(Link):
         )
 
     async def close(self) -> None:
-        notifier, bus = self._notifier, self._bus
+        bus, rx_thread = self._bus, self._rx_thread
         if self._reader_fd is not None:
             with contextlib.suppress(Exception):
                 asyncio.get_running_loop().remove_reader(self._reader_fd)
             self._reader_fd = None
-        self._notifier = None
+        self._rx_thread = None
         self._bus = None
-        self._reader = None
+        if self._closed is not None:
+            self._closed.set()
         for waiter in self._waiters:
             if not waiter.done():
                 waiter.set_result(None)
         self._waiters.clear()
-        if notifier is not None:
-            try:
-                if self._notifier_threaded:
-                    # Joins the receive thread (up to its 0.1 s poll): off the loop.
-                    await asyncio.to_thread(notifier.stop, 1.0)
-                else:
-                    notifier.stop()
-            except Exception:
-                logger.exception("CAN %s/%s: stopping the receiver failed", self.interface, self.channel)
+        if rx_thread is not None:
+            self._rx_stop.set()
+            await asyncio.to_thread(rx_thread.join, 1.0)  # up to its 0.1 s poll: off the loop
         if bus is not None:
             try:
                 await asyncio.to_thread(bus.shutdown)
@@ -398,16 +386,11 @@ class OdriveCanLink(Link):
             logger.info("CAN %s/%s closed; counters %s", self.interface, self.channel, self.counters())
 
     async def run(self) -> None:
-        reader = self._reader
-        if reader is None:
+        """Frames are handled as they arrive (in the receive callback); this waits until the link closes."""
+        closed = self._closed
+        if closed is None or self._bus is None:
             raise DriverOperationError(f"{self.name}: run() before open()")
-        while True:
-            msg = await reader.get_message()
-            try:
-                self._dispatch(msg)
-            except Exception:
-                self._counters["dispatch_errors"] += 1
-                self._log.log("dispatch", logging.ERROR, "CAN: frame %s could not be handled", msg, exc_info=True)
+        await closed.wait()
 
     def counters(self) -> Mapping[str, int]:
         return dict(self._counters)
@@ -599,26 +582,62 @@ class OdriveCanLink(Link):
 
     # -------------------------------------------------------------- receive
     def _on_receive_error(self, exc: Exception) -> None:
-        """The receive thread died (python-can's notifier stops on an error)."""
+        """The receive thread died (it stops on an error)."""
         self._counters["rx_errors"] += 1
         self._receive_failed = f"{type(exc).__name__}: {exc}"
         self._mark_down(f"receiving failed: {exc}")
         logger.error("CAN %s/%s: receiving failed and stopped: %s", self.interface, self.channel, exc)
 
     def _on_readable(self) -> None:
-        """The socket has a frame (or an error): receive it without blocking."""
-        bus, reader = self._bus, self._reader
-        if bus is None or reader is None:
-            return
+        """The socket has frames (or an error): take what is there, up to a batch, without blocking."""
+        bus = self._bus
+        for _ in range(RX_BATCH):
+            if bus is None or self._bus is not bus:
+                return
+            try:
+                msg = bus.recv(0)
+            except (can.CanError, OSError) as exc:
+                self._counters["rx_errors"] += 1
+                self._mark_down(f"receive failed: {exc}")
+                self._log.log("rx-error", logging.ERROR, "CAN %s: receive failed: %s", self.channel, exc)
+                return
+            if msg is None:
+                return
+            self._handle_frame(msg)
+
+    def _receive_thread(self, bus: can.BusABC, loop: asyncio.AbstractEventLoop) -> None:
+        """For interfaces without a file descriptor: wait for a frame, take the ones queued behind it,
+        and hand the batch to the event loop in one call (one wake-up per batch, not per frame)."""
+        while not self._rx_stop.is_set():
+            try:
+                msg = bus.recv(0.1)
+                if msg is None:
+                    continue
+                batch = [msg]
+                while len(batch) < RX_BATCH and (more := bus.recv(0)) is not None:
+                    batch.append(more)
+            except Exception as exc:
+                if not self._rx_stop.is_set():
+                    with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
+                        loop.call_soon_threadsafe(self._on_receive_error, exc)
+                return
+            try:
+                loop.call_soon_threadsafe(self._handle_frames, bus, batch)
+            except RuntimeError:  # the loop closed meanwhile
+                return
+
+    def _handle_frames(self, bus: can.BusABC, batch: list[can.Message]) -> None:
+        for msg in batch:
+            if self._bus is not bus:
+                return  # closed (or reopened) since the batch was taken
+            self._handle_frame(msg)
+
+    def _handle_frame(self, msg: can.Message) -> None:
         try:
-            msg = bus.recv(0)
-        except (can.CanError, OSError) as exc:
-            self._counters["rx_errors"] += 1
-            self._mark_down(f"receive failed: {exc}")
-            self._log.log("rx-error", logging.ERROR, "CAN %s: receive failed: %s", self.channel, exc)
-            return
-        if msg is not None:
-            reader.on_message_received(msg)
+            self._dispatch(msg)
+        except Exception:
+            self._counters["dispatch_errors"] += 1
+            self._log.log("dispatch", logging.ERROR, "CAN: frame %s could not be handled", msg, exc_info=True)
 
     def _measure_clock_offset(self) -> None:
         """Offset from the wall clock (frame timestamps) to the monotonic clock."""
