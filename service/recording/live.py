@@ -7,12 +7,14 @@ recording. The server is the Foxglove SDK's (``foxglove-sdk``: a Rust server
 with its own threads, speaking the Foxglove WebSocket protocol to the
 Foxglove app, Lichtblick or any client of that protocol).
 
-Off the control loop, like the recorder: ``write*`` only put records on a
-bounded queue (never block, never raise; a full queue drops and counts). A
-publisher thread encodes them and hands them to the server, and only for the
-channels some client subscribed to, so with no client connected the cost is a
-queue put; it gives the GIL up after every message, so the event loop never
-waits the interpreter's 5 ms switch interval for it. The server keeps at
+Off the control loop, like the recorder: ``write*`` only append records to a
+bounded queue (never block, never raise; a full queue drops and counts), and
+never wake the publisher thread: it looks every ``LIVE_INTERVAL_S`` and takes
+what came. It encodes records and hands them to the server only for the
+channels some client subscribed to (a step's messages are not even built
+otherwise), so with no client connected the cost is an append; it gives the
+GIL up after every message, so the event loop never waits the interpreter's
+5 ms switch interval for it. The server keeps at
 most ``client_backlog_messages`` per client and drops a slow client's oldest
 messages: a slow or stuck laptop never holds the rover up. The fixed
 ``map -> local_ned`` transform and the planned path are sent again every
@@ -25,11 +27,10 @@ that network.
 
 from __future__ import annotations
 
-import contextlib
 import logging
-import queue
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any, Final
 
@@ -40,10 +41,14 @@ logger = logging.getLogger(__name__)
 
 #: How often the latched messages (the map transform, the planned path) are sent again.
 LATCH_INTERVAL_S: Final = 1.0
+#: How often the publisher thread looks at its queue: a viewer sees records at most this much later.
+LIVE_INTERVAL_S: Final = 0.02
 
 _Item = tuple[str, Any, int]  # topic ("" for a step), message or step, log time ns
 _STOP: Final[_Item] = ("<stop>", None, 0)
 _STEP: Final = ""
+#: The channels a step is published on (``channels.step_messages``).
+_STEP_TOPICS: Final = (channels.TOPIC_STEP, channels.TOPIC_POSE, channels.TOPIC_DESIRED_POSE, channels.TOPIC_TF)
 
 
 class LiveViewError(Exception):
@@ -67,7 +72,10 @@ class LiveView:
         self.requested_port = port
         self.name = name
         self.client_backlog_messages = client_backlog_messages
-        self._queue: queue.Queue[_Item] = queue.Queue(maxsize=queue_max_messages)
+        # deque.append and popleft are atomic: the callers' side takes no lock.
+        self._queue: deque[_Item] = deque()
+        self._queue_max = queue_max_messages
+        self._stop_event = threading.Event()
         self._accepting = False
         self._thread: threading.Thread | None = None
         self._server: Any = None
@@ -108,8 +116,8 @@ class LiveView:
         if not self._accepting and self._thread is None:
             return
         self._accepting = False
-        with contextlib.suppress(queue.Full):
-            self._queue.put_nowait(_STOP)
+        self._queue.append(_STOP)
+        self._stop_event.set()
         if self._thread is not None:
             self._thread.join(5.0)
             self._thread = None
@@ -134,7 +142,7 @@ class LiveView:
         return int(self._server.port) if self._server is not None else self.requested_port
 
     def stats(self) -> LiveStats:
-        return LiveStats(self.sent, self.dropped, self._queue.qsize())
+        return LiveStats(self.sent, self.dropped, len(self._queue))
 
     # --- the Telemetry face ------------------------------------------------------------------------
 
@@ -155,35 +163,38 @@ class LiveView:
     def _put(self, item: _Item) -> None:
         if not self._accepting:
             return
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
-            with self._drop_lock:
-                self.dropped += 1
+        if len(self._queue) < self._queue_max:
+            self._queue.append(item)
+            return
+        with self._drop_lock:
+            self.dropped += 1
 
     # --- the publisher thread ----------------------------------------------------------------------
 
     def _main(self) -> None:
         next_latch = 0.0
+        items = self._queue
         while True:
             now = time.monotonic()
             if now >= next_latch:
                 self._send_latched()
                 next_latch = now + LATCH_INTERVAL_S
-            try:
-                item = self._queue.get(timeout=max(0.0, next_latch - time.monotonic()))
-            except queue.Empty:
-                continue
-            if item is _STOP:
-                return
-            try:
-                self._publish(item)
-            except Exception:  # a bad record must not end the live view
-                logger.exception("live view: cannot publish a record on %s", item[0] or channels.TOPIC_STEP)
+            if not items:
+                self._stop_event.wait(max(0.0, min(LIVE_INTERVAL_S, next_latch - time.monotonic())))
+            while items:
+                item = items.popleft()
+                if item is _STOP:
+                    return
+                try:
+                    self._publish(item)
+                except Exception:  # a bad record must not end the live view
+                    logger.exception("live view: cannot publish a record on %s", item[0] or channels.TOPIC_STEP)
 
     def _publish(self, item: _Item) -> None:
         topic, payload, log_time_ns = item
         if topic == _STEP:
+            if not any(self._channels[name].has_sinks() for name in _STEP_TOPICS):
+                return  # nobody subscribed: not even built
             messages = channels.step_messages(payload, log_time_ns)
         elif topic in self._channels:
             messages = [(topic, payload)]
