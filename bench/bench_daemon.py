@@ -186,10 +186,11 @@ def can_daemon_data(channel: str, rate_hz: float, record_dir: Path | None) -> di
         "recorder": {"enabled": record_dir is not None, "directory": str(record_dir or "logs")},
         "sim": {"enabled": False},
         "failsafe": {"startup_timeout_s": 20.0},
+        "live": {"enabled": False},
     }
 
 
-def mavlink_daemon_yaml(port: int, rate_hz: float, record_dir: Path | None) -> str:
+def mavlink_daemon_yaml(port: int, rate_hz: float, record_dir: Path | None, live: bool = False) -> str:
     data = {
         "control": {"rate_hz": rate_hz, "path": circle_path()},
         "pose_source": {"kind": "mavlink"},
@@ -198,6 +199,7 @@ def mavlink_daemon_yaml(port: int, rate_hz: float, record_dir: Path | None) -> s
                     "hold_on_stop": False},
         "recorder": {"enabled": record_dir is not None, "directory": str(record_dir or "logs")},
         "failsafe": {"startup_timeout_s": 30.0, "pose_stale_s": 0.5},
+        "live": {"enabled": live, "port": 0},
     }
     return json.dumps(data)  # JSON is YAML
 
@@ -816,8 +818,10 @@ asyncio.run(main())
 class MavlinkRun:
     """``neurotrack sim --mavlink`` and ``neurotrack run`` (or the bare echo) as child processes."""
 
-    def __init__(self, rate_hz: float, record_dir: Path | None, relay: bool, echo: bool = False) -> None:
+    def __init__(self, rate_hz: float, record_dir: Path | None, relay: bool, echo: bool = False,
+                 live: bool = False) -> None:
         self.rate_hz = rate_hz
+        self.live = live
         self.record_dir = record_dir
         self.echo = echo
         self.daemon_port = free_udp_port()
@@ -855,7 +859,7 @@ class MavlinkRun:
             self.tracking.set()
         else:
             config = Path(self._tmp.name) / "daemon.yaml"
-            config.write_text(mavlink_daemon_yaml(self.daemon_port, self.rate_hz, self.record_dir))
+            config.write_text(mavlink_daemon_yaml(self.daemon_port, self.rate_hz, self.record_dir, self.live))
             self.daemon = subprocess.Popen([sys.executable, "-m", "service.cli", "run", "--config", str(config)],
                                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                                            env=env)
@@ -899,10 +903,10 @@ def pid_rss_mb(pid: int) -> float:
     return math.nan
 
 
-async def mavlink_cpu(rate_hz: float, record: bool, seconds: float) -> tuple[float, float]:
+async def mavlink_cpu(rate_hz: float, record: bool, seconds: float, live: bool = False) -> tuple[float, float]:
     """(CPU fraction, resident MB) of the MAVLink daemon process."""
     with tempfile.TemporaryDirectory(prefix="bench-mavlink-rec-") as tmp:
-        run = MavlinkRun(rate_hz, Path(tmp) if record else None, relay=False)
+        run = MavlinkRun(rate_hz, Path(tmp) if record else None, relay=False, live=live)
         try:
             await run.start()
             assert run.daemon is not None
@@ -1024,6 +1028,9 @@ def stage_cpu(seconds: float) -> None:
         fraction, rss_mb = asyncio.run(mavlink_cpu(100.0, record, seconds))
         rows.append((f"MAVLink, recording {'on' if record else 'off'}", fraction,
                      f"(vehicle in its own process; daemon resident {rss_mb:.0f} MB)"))
+    fraction, rss_mb = asyncio.run(mavlink_cpu(100.0, True, seconds, live=True))
+    rows.append(("MAVLink, rec on + live view", fraction,
+                 f"(the live view served, no client connected; daemon resident {rss_mb:.0f} MB)"))
     sitl = sitl_cpu(seconds)
     if sitl is None:
         print("   (no ArduPilot Rover SITL found for the row against the real autopilot: set NEUROTRACK_SITL)")
