@@ -1,0 +1,361 @@
+"""The batch runner: N candidates advanced in lock step, the plant of :mod:`sim.plant` over arrays.
+
+Each candidate is one run of :func:`sim.scenario.run_scenario`: the same reference (its
+geometry shared, its state per candidate), its own controller gains, its own rover limits and
+its own plant (motor lag, wheel speed and acceleration limits, slip, encoder noise, noise seed).
+Every step does for all candidates what the scalar runner does for one: measure the pose (true,
+or dead-reckoned from the encoders), run the tracker (:mod:`service.tracking.batch`), hand the
+wheel speeds to the plant, advance it. A candidate whose run ends (at rest within the goal
+tolerance, or non-finite) stops counting in its figures; the batch ends when all have ended or
+the duration runs out.
+
+The noise is Python's own :class:`random.Random` per seed, drawn in the order the scalar plant
+draws it and tabulated once per distinct seed, so a seeded candidate repeats the scalar run.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from service.tracking.batch import (
+    Array,
+    BatchController,
+    BatchGains,
+    BatchLimits,
+    BatchPathDistance,
+    BoolArray,
+    apply_limits,
+    batch_reference,
+    integrate_arc,
+    local_error,
+    twist_from_wheel_speeds,
+    wheel_speeds_from_twist,
+)
+from service.tracking.control import (
+    BacksteppingController,
+    Controller,
+    DiscretePathController,
+    NeurodynamicController,
+)
+from service.tracking.limits import RoverLimits
+from service.tracking.paths import Reference, reference_path
+from service.tracking.types import Pose2D
+from sim.plant import PlantParams
+from sim.scenario import STOPPED_MPS, STOPPED_RADPS, Scenario
+
+
+@dataclass(frozen=True)
+class BatchPlantParams:
+    """:class:`sim.plant.PlantParams` per candidate. ``seed`` indexes the noise of each."""
+
+    wheel_radius_m: float
+    track_width_m: float
+    motor_time_constant_s: Array
+    max_wheel_speed_radps: Array
+    max_wheel_accel_radps2: Array
+    slip_fraction: Array
+    slip_std: Array
+    encoder_counts_per_rev: Array
+    encoder_noise_rad: Array
+    seed: Array
+
+    @staticmethod
+    def of(plants: Sequence[PlantParams]) -> BatchPlantParams:
+        """One row per candidate from scalar plant parameters (all with the same wheels)."""
+        first = plants[0]
+        if any(p.wheel_radius_m != first.wheel_radius_m or p.track_width_m != first.track_width_m for p in plants):
+            raise ValueError("batch plant: every candidate needs the same wheel radius and track width")
+
+        def column(name: str) -> Array:
+            return np.array([float(getattr(p, name)) for p in plants])
+
+        return BatchPlantParams(first.wheel_radius_m, first.track_width_m, column("motor_time_constant_s"),
+                                column("max_wheel_speed_radps"), column("max_wheel_accel_radps2"),
+                                column("slip_fraction"), column("slip_std"), column("encoder_counts_per_rev"),
+                                column("encoder_noise_rad"), column("seed"))
+
+
+def _gauss_table(seed: int, offset: int, count: int) -> Array:
+    rng = random.Random(seed + offset)
+    return np.array([rng.gauss(0.0, 1.0) for _ in range(count)])
+
+
+class BatchPlant:
+    """:class:`sim.plant.DiffDrivePlant` for N candidates (no fault injection)."""
+
+    def __init__(self, params: BatchPlantParams, x_m: Array, y_m: Array, theta_rad: Array, n_steps: int) -> None:
+        self.p = params
+        n = params.seed.size
+        self.x_m, self.y_m, self.theta_rad = x_m.copy(), y_m.copy(), theta_rad.copy()
+        self.left_radps, self.right_radps = np.zeros(n), np.zeros(n)
+        self.left_pos_rad, self.right_pos_rad = np.zeros(n), np.zeros(n)
+        self.cmd_left, self.cmd_right = np.zeros(n), np.zeros(n)
+        self.ideal = bool(np.all((params.motor_time_constant_s == 0.0) & np.isinf(params.max_wheel_speed_radps)
+                                 & np.isinf(params.max_wheel_accel_radps2) & (params.slip_fraction == 0.0)
+                                 & (params.slip_std == 0.0)))
+        self._ideal_rows = ((params.motor_time_constant_s == 0.0) & np.isinf(params.max_wheel_speed_radps)
+                            & np.isinf(params.max_wheel_accel_radps2) & (params.slip_fraction == 0.0)
+                            & (params.slip_std == 0.0))
+        self._lag = params.motor_time_constant_s > 0.0
+        self._trapezoid = self._lag | np.isfinite(params.max_wheel_accel_radps2)
+        # Noise: unit normals in the scalar plant's draw order, one table per distinct seed.
+        seeds = params.seed.astype(np.int64)
+        unique, self._seed_row = np.unique(seeds, return_inverse=True)
+        slipping = params.slip_std > 0.0
+        noisy = params.encoder_noise_rad > 0.0
+        self._slip_table = (np.stack([_gauss_table(int(s), 0, 2 * (n_steps + 1)) for s in unique])
+                            if slipping.any() else None)
+        # Two reads before the first step, then one per step (two wheels each).
+        self._encoder_table = (np.stack([_gauss_table(int(s), 1_000_003, 2 * (n_steps + 3)) for s in unique])
+                               if noisy.any() else None)
+        self._slip_draws = 0
+        self._encoder_draws = 0
+
+    def set_command(self, left_radps: Array, right_radps: Array) -> None:
+        self.cmd_left, self.cmd_right = left_radps, right_radps
+
+    def _next_wheel_speed(self, current: Array, command: Array, dt_s: float) -> Array:
+        p = self.p
+        command = np.maximum(-p.max_wheel_speed_radps, np.minimum(p.max_wheel_speed_radps, command))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lagged = current + (command - current) * (1.0 - np.exp(-dt_s / p.motor_time_constant_s))
+        target = np.where(self._lag, lagged, command)
+        max_change = p.max_wheel_accel_radps2 * dt_s
+        return current + np.maximum(-max_change, np.minimum(max_change, target - current))
+
+    def _slip(self) -> Array:
+        p = self.p
+        if self._slip_table is None:
+            return p.slip_fraction
+        z = self._slip_table[self._seed_row, self._slip_draws]
+        self._slip_draws += 1
+        # random.gauss(mu, sigma) is mu + z * sigma.
+        drawn = np.minimum(1.0, np.maximum(0.0, p.slip_fraction + z * p.slip_std))
+        return np.where(p.slip_std > 0.0, drawn, p.slip_fraction)
+
+    def step(self, dt_s: float) -> None:
+        p = self.p
+        R, D_w = p.wheel_radius_m, p.track_width_m
+        if self.ideal:
+            self.left_pos_rad = self.left_pos_rad + self.cmd_left * dt_s
+            self.right_pos_rad = self.right_pos_rad + self.cmd_right * dt_s
+            self.left_radps, self.right_radps = self.cmd_left, self.cmd_right
+            v, w = twist_from_wheel_speeds(self.cmd_left, self.cmd_right, R, D_w)
+            self.x_m, self.y_m, self.theta_rad = integrate_arc(self.x_m, self.y_m, self.theta_rad, v, w, dt_s)
+            return
+        # (An ideal candidate in a mixed batch takes its command at once, as the scalar plant's own branch.)
+        after_left = np.where(self._ideal_rows, self.cmd_left,
+                              self._next_wheel_speed(self.left_radps, self.cmd_left, dt_s))
+        after_right = np.where(self._ideal_rows, self.cmd_right,
+                               self._next_wheel_speed(self.right_radps, self.cmd_right, dt_s))
+        mean_left = np.where(self._trapezoid, 0.5 * (self.left_radps + after_left), after_left)
+        mean_right = np.where(self._trapezoid, 0.5 * (self.right_radps + after_right), after_right)
+        self.left_pos_rad = self.left_pos_rad + mean_left * dt_s
+        self.right_pos_rad = self.right_pos_rad + mean_right * dt_s
+        self.left_radps, self.right_radps = after_left, after_right
+        ground_left = mean_left * (1.0 - self._slip())
+        ground_right = mean_right * (1.0 - self._slip())
+        v, w = twist_from_wheel_speeds(ground_left, ground_right, R, D_w)
+        self.x_m, self.y_m, self.theta_rad = integrate_arc(self.x_m, self.y_m, self.theta_rad, v, w, dt_s)
+
+    def measured_wheel_positions_rad(self) -> tuple[Array, Array]:
+        """What the encoders read: with noise, quantised to counts."""
+        return self._measure(self.left_pos_rad), self._measure(self.right_pos_rad)
+
+    def _measure(self, position_rad: Array) -> Array:
+        p = self.p
+        if self._encoder_table is not None:
+            z = self._encoder_table[self._seed_row, self._encoder_draws]
+            self._encoder_draws += 1
+            position_rad = np.where(p.encoder_noise_rad > 0.0, position_rad + z * p.encoder_noise_rad, position_rad)
+        counts = p.encoder_counts_per_rev
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rad_per_count = 2.0 * math.pi / counts
+            quantised = np.round(position_rad / rad_per_count) * rad_per_count
+        return np.where(counts > 0, quantised, position_rad)
+
+
+@dataclass(frozen=True)
+class BatchRun:
+    """N candidates of one run: the reference (built fresh for this batch), the gains, the limits
+    and the plant per candidate, the start, the clock."""
+
+    reference: Reference
+    gains: BatchGains
+    limits: BatchLimits
+    plant: BatchPlantParams
+    initial_pose: Pose2D
+    dt_s: float
+    duration_s: float
+    goal_tolerance_m: float
+    odometry: bool = False
+
+
+@dataclass
+class BatchResult:
+    """Per candidate: the figures of :func:`service.tracking.metrics.tracking_metrics` that a
+    search needs, where and when its run ended; the trajectory when recorded."""
+
+    steps: Array
+    arrived: BoolArray
+    failed: BoolArray
+    end_t_s: Array
+    max_dv_per_step_mps: Array
+    max_dw_per_step_radps: Array
+    peak_accel_mps2: Array
+    peak_ang_accel_radps2: Array
+    peak_jerk_mps3: Array
+    path_cross_track_rms_m: Array
+    path_cross_track_max_m: Array
+    rest_m: Array
+    candidate_steps: int
+    #: Recorded per step (when asked): name -> array of shape (steps, N).
+    trace: dict[str, Array] = field(default_factory=dict)
+
+
+TRACE_NAMES = ("x_m", "y_m", "theta_rad", "true_x_m", "true_y_m", "true_theta_rad", "x_d_m", "y_d_m",
+               "theta_d_rad", "v_d_mps", "w_d_radps", "v_c_mps", "w_c_radps")
+
+
+def run_batch(run: BatchRun, record: bool = False,
+              on_progress: Callable[[int, int], None] | None = None,
+              should_stop: Callable[[], bool] | None = None) -> BatchResult:
+    """Run every candidate to its end (see the module). ``on_progress(step, n_steps)`` is called
+    now and then; ``should_stop()`` ends the batch early (the figures so far are returned)."""
+    n = run.gains.n
+    n_steps = math.floor(run.duration_s / run.dt_s + 1e-9)
+    reference = batch_reference(run.reference, n, run.dt_s, n_steps)
+    path = reference_path(run.reference)
+    distance = BatchPathDistance(path, n) if path is not None else None
+    controller = BatchController(run.gains)
+    limits = run.limits
+    start = run.initial_pose
+    plant = BatchPlant(run.plant, np.full(n, start.x_m), np.full(n, start.y_m), np.full(n, start.theta_rad), n_steps)
+    R, D_w = run.plant.wheel_radius_m, run.plant.track_width_m
+    odo_x, odo_y, odo_theta = np.full(n, start.x_m), np.full(n, start.y_m), np.full(n, start.theta_rad)
+    last_left, last_right = plant.measured_wheel_positions_rad()
+
+    running = np.ones(n, dtype=bool)
+    arrived = np.zeros(n, dtype=bool)
+    failed = np.zeros(n, dtype=bool)
+    steps = np.zeros(n)
+    end_t = np.zeros(n)
+    v_prev, w_prev = np.zeros(n), np.zeros(n)
+    accel_prev = np.zeros(n)
+    have_accel = False
+    max_dv, max_dw, peak_a, peak_aa, peak_j = (np.zeros(n) for _ in range(5))
+    sum_sq, max_xt = np.zeros(n), np.zeros(n)
+    rest_x, rest_y = np.full(n, start.x_m), np.full(n, start.y_m)
+    trace: dict[str, list[Array]] = {name: [] for name in TRACE_NAMES} if record else {}
+    last_t: float | None = None
+    done_steps = 0
+    for k in range(n_steps + 1):
+        t_s = k * run.dt_s
+        dt_s = 0.0 if last_t is None else t_s - last_t
+        if run.odometry:
+            left, right = plant.measured_wheel_positions_rad()
+            d_left, d_right = left - last_left, right - last_right
+            odo_x, odo_y, odo_theta = integrate_arc(odo_x, odo_y, odo_theta, 0.5 * R * (d_left + d_right),
+                                                    R * (d_left - d_right) / D_w, 1.0)
+            last_left, last_right = left, right
+            x, y, theta = odo_x, odo_y, odo_theta
+        else:
+            x, y, theta = plant.x_m, plant.y_m, plant.theta_rad
+        desired = reference.sample(k, t_s, dt_s, x, y)
+        e_D, e_L, e_theta = local_error(x, y, theta, desired.x_m, desired.y_m, desired.theta_rad)
+        v_c_raw, w_c_raw = controller.step(e_D, e_L, e_theta, desired.v_d, desired.w_d, dt_s)
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            v_c, w_c = apply_limits(v_c_raw, w_c_raw, v_prev, w_prev, dt_s, limits)
+        bad = ~np.isfinite(v_c + w_c + x + y + theta)
+        if bad.any():
+            failed |= bad & running
+            running &= ~bad
+            v_c, w_c = np.where(bad, 0.0, v_c), np.where(bad, 0.0, w_c)
+        # The figures of service.tracking.metrics, for the candidates still running.
+        dv_signed = v_c - v_prev
+        dv, dw = np.abs(dv_signed), np.abs(w_c - w_prev)
+        np.maximum(max_dv, np.where(running, dv, 0.0), out=max_dv)
+        np.maximum(max_dw, np.where(running, dw, 0.0), out=max_dw)
+        if dt_s > 0.0:
+            np.maximum(peak_a, np.where(running, dv / dt_s, 0.0), out=peak_a)
+            np.maximum(peak_aa, np.where(running, dw / dt_s, 0.0), out=peak_aa)
+            accel = dv_signed / dt_s
+            if have_accel:
+                np.maximum(peak_j, np.where(running, np.abs(accel - accel_prev) / dt_s, 0.0), out=peak_j)
+            accel_prev, have_accel = accel, True
+        if distance is not None:
+            d = distance.distance(x, y)
+            sum_sq += np.where(running, d * d, 0.0)
+            np.maximum(max_xt, np.where(running, d, 0.0), out=max_xt)
+        steps += running
+        end_t = np.where(running, t_s, end_t)
+        rest_x, rest_y = np.where(running, plant.x_m, rest_x), np.where(running, plant.y_m, rest_y)
+        v_prev, w_prev = v_c, w_c
+        last_t = t_s
+        if record:
+            for name, value in zip(TRACE_NAMES, (x, y, theta, plant.x_m, plant.y_m, plant.theta_rad, desired.x_m,
+                                                 desired.y_m, desired.theta_rad, desired.v_d, desired.w_d, v_c, w_c),
+                                   strict=True):
+                trace[name].append(np.where(running, value, np.nan))
+        done_steps += int(running.sum())
+        # The run ends at rest within the goal tolerance, as the rover measures itself.
+        ground_v, ground_w = twist_from_wheel_speeds(plant.left_radps, plant.right_radps, R, D_w)
+        near = np.hypot(reference.goal_x_m - x, reference.goal_y_m - y) < run.goal_tolerance_m
+        stopped = (np.abs(v_c) < STOPPED_MPS) & (np.abs(ground_v) < STOPPED_MPS) & (np.abs(ground_w) < STOPPED_RADPS)
+        now_arrived = running & desired.finished & near & stopped
+        arrived |= now_arrived
+        running &= ~now_arrived
+        if not running.any() or (should_stop is not None and should_stop()):
+            break
+        if on_progress is not None and k % 200 == 0:
+            on_progress(k, n_steps)
+        plant.set_command(*wheel_speeds_from_twist(v_c, w_c, limits.wheel_radius_m, limits.track_width_m))
+        plant.step(run.dt_s)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms = np.sqrt(sum_sq / steps)
+    goal_x, goal_y = reference.goal_x_m, reference.goal_y_m
+    return BatchResult(
+        steps=steps, arrived=arrived, failed=failed, end_t_s=end_t, max_dv_per_step_mps=max_dv,
+        max_dw_per_step_radps=max_dw, peak_accel_mps2=peak_a, peak_ang_accel_radps2=peak_aa,
+        peak_jerk_mps3=peak_j, path_cross_track_rms_m=rms if distance is not None else np.full(n, np.nan),
+        path_cross_track_max_m=max_xt if distance is not None else np.full(n, np.nan),
+        rest_m=np.hypot(goal_x - rest_x, goal_y - rest_y), candidate_steps=done_steps,
+        trace={name: np.array(values) for name, values in trace.items()})
+
+
+def batch_gains_of(controller: Controller, n: int = 1) -> BatchGains:
+    """The gains of a scalar controller, repeated for ``n`` candidates."""
+    ones = np.ones(n)
+    if isinstance(controller, BacksteppingController):
+        k = controller.gains
+        return BatchGains.backstepping(k.c1 * ones, k.c2 * ones, k.c3 * ones)
+    if isinstance(controller, DiscretePathController | NeurodynamicController):
+        g = controller.gains
+        kind: Literal["discrete", "neurodynamic"] = ("discrete" if isinstance(controller, DiscretePathController)
+                                                     else "neurodynamic")
+        return BatchGains.neuro(kind, g.k2 * ones, g.k3 * ones, g.neuron.A * ones, g.neuron.B * ones,
+                                g.neuron.D * ones)
+    raise TypeError(f"no batch form of the controller {controller.name}")
+
+
+def batch_limits_of(limits: RoverLimits, n: int = 1) -> BatchLimits:
+    """Scalar rover limits, repeated for ``n`` candidates."""
+    ones = np.ones(n)
+    return BatchLimits(limits.max_speed_mps * ones, limits.max_turn_rate_radps * ones,
+                       limits.max_wheel_speed_radps * ones, limits.max_accel_mps2 * ones,
+                       limits.max_ang_accel_radps2 * ones, limits.wheel_radius_m, limits.track_width_m)
+
+
+def batch_run_of(scenario: Scenario, n: int = 1) -> BatchRun:
+    """A scalar scenario as a batch of ``n`` identical candidates (its reference is used as it is:
+    give a fresh scenario)."""
+    return BatchRun(reference=scenario.reference, gains=batch_gains_of(scenario.controller, n),
+                    limits=batch_limits_of(scenario.limits, n), plant=BatchPlantParams.of([scenario.plant] * n),
+                    initial_pose=scenario.initial_pose, dt_s=scenario.dt_s, duration_s=scenario.duration_s,
+                    goal_tolerance_m=scenario.goal_tolerance_m, odometry=scenario.odometry)
