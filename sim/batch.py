@@ -227,7 +227,14 @@ def run_batch(run: BatchRun, record: bool = False,
               on_progress: Callable[[int, int], None] | None = None,
               should_stop: Callable[[], bool] | None = None) -> BatchResult:
     """Run every candidate to its end (see the module). ``on_progress(step, n_steps)`` is called
-    now and then; ``should_stop()`` ends the batch early (the figures so far are returned)."""
+    now and then; ``should_stop()`` ends the batch early (the figures so far are returned).
+    A candidate gone non-finite is marked failed; its NaNs raise no floating-point warnings."""
+    with np.errstate(all="ignore"):
+        return _run_batch(run, record, on_progress, should_stop)
+
+
+def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], None] | None,
+               should_stop: Callable[[], bool] | None) -> BatchResult:
     n = run.gains.n
     n_steps = math.floor(run.duration_s / run.dt_s + 1e-9)
     reference = batch_reference(run.reference, n, run.dt_s, n_steps)

@@ -490,15 +490,19 @@ class BatchPathDistance:
             self._first = False
         else:
             first, last = self._segment_of(self.s_m - self.window_m), self._segment_of(self.s_m + self.window_m)
-        best_sq = np.full(x.shape, np.inf)
-        best_s = self.s_m.copy()
-        for index in range(int(first.min()), int(last.max()) + 1):
-            ax, ay, ux, uy = self._ax[index], self._ay[index], self._ux[index], self._uy[index]
-            along = np.minimum(np.maximum((x - ax) * ux + (y - ay) * uy, 0.0), self._len[index])
-            dx, dy = x - ax - along * ux, y - ay - along * uy
-            distance_sq = dx * dx + dy * dy
-            better = (distance_sq < best_sq) & (index >= first) & (index <= last)
-            best_sq = np.where(better, distance_sq, best_sq)
-            best_s = np.where(better, self._start[index] + along, best_s)
+        lo, hi = int(first.min()), int(last.max()) + 1
+        # All segments of the span at once, (N, S): the first smallest wins, as in the scalar loop.
+        ax, ay, ux, uy = self._ax[lo:hi], self._ay[lo:hi], self._ux[lo:hi], self._uy[lo:hi]
+        rel_x, rel_y = x[:, None] - ax, y[:, None] - ay
+        along = np.minimum(np.maximum(rel_x * ux + rel_y * uy, 0.0), self._len[lo:hi])
+        dx, dy = rel_x - along * ux, rel_y - along * uy
+        distance_sq = dx * dx + dy * dy
+        index = np.arange(lo, hi)
+        outside = (index < first[:, None]) | (index > last[:, None])
+        distance_sq[outside] = np.inf
+        best = np.argmin(distance_sq, axis=1)
+        rows = np.arange(x.size)
+        best_sq = distance_sq[rows, best]
+        best_s = self._start[lo + best] + along[rows, best]
         self.s_m = best_s
         return np.asarray(np.sqrt(best_sq), dtype=np.float64)
