@@ -297,6 +297,12 @@ def build_parser() -> argparse.ArgumentParser:
                                       "valid indexed one")
     mcap_recovery.add_arguments(recover_parser)
     recover_parser.set_defaults(func=mcap_recovery.run)
+    from service import tune
+
+    tune_parser = verbs.add_parser("tune", help="search the controller's gains and the speed profile for this "
+                                   "rover (its limits and lag from --config) with the batch simulator")
+    tune.add_arguments(tune_parser)
+    tune_parser.set_defaults(func=tune.run)
     return parser
 
 

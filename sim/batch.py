@@ -30,6 +30,7 @@ from service.tracking.batch import (
     BatchLimits,
     BatchPathDistance,
     BoolArray,
+    IntArray,
     apply_limits,
     batch_reference,
     integrate_arc,
@@ -116,6 +117,16 @@ class BatchPlant:
                                if noisy.any() else None)
         self._slip_draws = 0
         self._encoder_draws = 0
+
+    def take(self, rows: IntArray) -> None:
+        """Keep only these candidates' rows."""
+        p = self.p
+        self.p = BatchPlantParams(p.wheel_radius_m, p.track_width_m, *(getattr(p, name)[rows] for name in (
+            "motor_time_constant_s", "max_wheel_speed_radps", "max_wheel_accel_radps2", "slip_fraction", "slip_std",
+            "encoder_counts_per_rev", "encoder_noise_rad", "seed")))
+        for name in ("x_m", "y_m", "theta_rad", "left_radps", "right_radps", "left_pos_rad", "right_pos_rad",
+                     "cmd_left", "cmd_right", "_ideal_rows", "_lag", "_trapezoid", "_seed_row"):
+            setattr(self, name, getattr(self, name)[rows])
 
     def set_command(self, left_radps: Array, right_radps: Array) -> None:
         self.cmd_left, self.cmd_right = left_radps, right_radps
@@ -233,6 +244,12 @@ def run_batch(run: BatchRun, record: bool = False,
         return _run_batch(run, record, on_progress, should_stop)
 
 
+#: Once fewer than this fraction of the candidates still run, the arrays drop the ones that ended.
+_COMPACT_BELOW = 0.6
+_FIGURES = ("steps", "end_t", "max_dv", "max_dw", "peak_a", "peak_aa", "peak_j", "sum_sq", "max_xt", "rest_x",
+            "rest_y")
+
+
 def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], None] | None,
                should_stop: Callable[[], bool] | None) -> BatchResult:
     n = run.gains.n
@@ -248,17 +265,17 @@ def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], No
     odo_x, odo_y, odo_theta = np.full(n, start.x_m), np.full(n, start.y_m), np.full(n, start.theta_rad)
     last_left, last_right = plant.measured_wheel_positions_rad()
 
+    # Per candidate still in the arrays (``index``: which candidate each row is); ``out``: every candidate.
+    index = np.arange(n)
     running = np.ones(n, dtype=bool)
     arrived = np.zeros(n, dtype=bool)
     failed = np.zeros(n, dtype=bool)
-    steps = np.zeros(n)
-    end_t = np.zeros(n)
+    f = {name: np.zeros(n) for name in _FIGURES}
+    f["rest_x"][:], f["rest_y"][:] = start.x_m, start.y_m
+    out = {name: value.copy() for name, value in f.items()}
     v_prev, w_prev = np.zeros(n), np.zeros(n)
     accel_prev = np.zeros(n)
     have_accel = False
-    max_dv, max_dw, peak_a, peak_aa, peak_j = (np.zeros(n) for _ in range(5))
-    sum_sq, max_xt = np.zeros(n), np.zeros(n)
-    rest_x, rest_y = np.full(n, start.x_m), np.full(n, start.y_m)
     trace: dict[str, list[Array]] = {name: [] for name in TRACE_NAMES} if record else {}
     last_t: float | None = None
     done_steps = 0
@@ -277,32 +294,31 @@ def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], No
         desired = reference.sample(k, t_s, dt_s, x, y)
         e_D, e_L, e_theta = local_error(x, y, theta, desired.x_m, desired.y_m, desired.theta_rad)
         v_c_raw, w_c_raw = controller.step(e_D, e_L, e_theta, desired.v_d, desired.w_d, dt_s)
-        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            v_c, w_c = apply_limits(v_c_raw, w_c_raw, v_prev, w_prev, dt_s, limits)
+        v_c, w_c = apply_limits(v_c_raw, w_c_raw, v_prev, w_prev, dt_s, limits)
         bad = ~np.isfinite(v_c + w_c + x + y + theta)
         if bad.any():
-            failed |= bad & running
+            failed[index[bad & running]] = True
             running &= ~bad
             v_c, w_c = np.where(bad, 0.0, v_c), np.where(bad, 0.0, w_c)
         # The figures of service.tracking.metrics, for the candidates still running.
         dv_signed = v_c - v_prev
         dv, dw = np.abs(dv_signed), np.abs(w_c - w_prev)
-        np.maximum(max_dv, np.where(running, dv, 0.0), out=max_dv)
-        np.maximum(max_dw, np.where(running, dw, 0.0), out=max_dw)
+        np.maximum(f["max_dv"], np.where(running, dv, 0.0), out=f["max_dv"])
+        np.maximum(f["max_dw"], np.where(running, dw, 0.0), out=f["max_dw"])
         if dt_s > 0.0:
-            np.maximum(peak_a, np.where(running, dv / dt_s, 0.0), out=peak_a)
-            np.maximum(peak_aa, np.where(running, dw / dt_s, 0.0), out=peak_aa)
+            np.maximum(f["peak_a"], np.where(running, dv / dt_s, 0.0), out=f["peak_a"])
+            np.maximum(f["peak_aa"], np.where(running, dw / dt_s, 0.0), out=f["peak_aa"])
             accel = dv_signed / dt_s
             if have_accel:
-                np.maximum(peak_j, np.where(running, np.abs(accel - accel_prev) / dt_s, 0.0), out=peak_j)
+                np.maximum(f["peak_j"], np.where(running, np.abs(accel - accel_prev) / dt_s, 0.0), out=f["peak_j"])
             accel_prev, have_accel = accel, True
         if distance is not None:
             d = distance.distance(x, y)
-            sum_sq += np.where(running, d * d, 0.0)
-            np.maximum(max_xt, np.where(running, d, 0.0), out=max_xt)
-        steps += running
-        end_t = np.where(running, t_s, end_t)
-        rest_x, rest_y = np.where(running, plant.x_m, rest_x), np.where(running, plant.y_m, rest_y)
+            f["sum_sq"] += np.where(running, d * d, 0.0)
+            np.maximum(f["max_xt"], np.where(running, d, 0.0), out=f["max_xt"])
+        f["steps"] += running
+        f["end_t"] = np.where(running, t_s, f["end_t"])
+        f["rest_x"], f["rest_y"] = np.where(running, plant.x_m, f["rest_x"]), np.where(running, plant.y_m, f["rest_y"])
         v_prev, w_prev = v_c, w_c
         last_t = t_s
         if record:
@@ -316,7 +332,7 @@ def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], No
         near = np.hypot(reference.goal_x_m - x, reference.goal_y_m - y) < run.goal_tolerance_m
         stopped = (np.abs(v_c) < STOPPED_MPS) & (np.abs(ground_v) < STOPPED_MPS) & (np.abs(ground_w) < STOPPED_RADPS)
         now_arrived = running & desired.finished & near & stopped
-        arrived |= now_arrived
+        arrived[index[now_arrived]] = True
         running &= ~now_arrived
         if not running.any() or (should_stop is not None and should_stop()):
             break
@@ -324,15 +340,32 @@ def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], No
             on_progress(k, n_steps)
         plant.set_command(*wheel_speeds_from_twist(v_c, w_c, limits.wheel_radius_m, limits.track_width_m))
         plant.step(run.dt_s)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        rms = np.sqrt(sum_sq / steps)
+        if not record and running.sum() < _COMPACT_BELOW * running.size:
+            # Drop the rows of the candidates that ended: their figures are final.
+            for name, value in f.items():
+                out[name][index] = value
+            rows = np.flatnonzero(running)
+            index, running = index[rows], running[rows]
+            f = {name: value[rows] for name, value in f.items()}
+            v_prev, w_prev, accel_prev = v_prev[rows], w_prev[rows], accel_prev[rows]
+            odo_x, odo_y, odo_theta = odo_x[rows], odo_y[rows], odo_theta[rows]
+            last_left, last_right = last_left[rows], last_right[rows]
+            reference.take(rows)
+            controller.take(rows)
+            plant.take(rows)
+            limits = limits.take(rows)
+            if distance is not None:
+                distance.take(rows)
+    for name, value in f.items():
+        out[name][index] = value
+    rms = np.sqrt(out["sum_sq"] / out["steps"])
     goal_x, goal_y = reference.goal_x_m, reference.goal_y_m
     return BatchResult(
-        steps=steps, arrived=arrived, failed=failed, end_t_s=end_t, max_dv_per_step_mps=max_dv,
-        max_dw_per_step_radps=max_dw, peak_accel_mps2=peak_a, peak_ang_accel_radps2=peak_aa,
-        peak_jerk_mps3=peak_j, path_cross_track_rms_m=rms if distance is not None else np.full(n, np.nan),
-        path_cross_track_max_m=max_xt if distance is not None else np.full(n, np.nan),
-        rest_m=np.hypot(goal_x - rest_x, goal_y - rest_y), candidate_steps=done_steps,
+        steps=out["steps"], arrived=arrived, failed=failed, end_t_s=out["end_t"], max_dv_per_step_mps=out["max_dv"],
+        max_dw_per_step_radps=out["max_dw"], peak_accel_mps2=out["peak_a"], peak_ang_accel_radps2=out["peak_aa"],
+        peak_jerk_mps3=out["peak_j"], path_cross_track_rms_m=rms if distance is not None else np.full(n, np.nan),
+        path_cross_track_max_m=out["max_xt"] if distance is not None else np.full(n, np.nan),
+        rest_m=np.hypot(goal_x - out["rest_x"], goal_y - out["rest_y"]), candidate_steps=done_steps,
         trace={name: np.array(values) for name, values in trace.items()})
 
 

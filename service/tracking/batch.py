@@ -98,6 +98,10 @@ class BatchGains:
     def n(self) -> int:
         return int(self.k2.size)
 
+    def take(self, rows: IntArray) -> BatchGains:
+        return BatchGains(self.kind, self.k2[rows], self.k3[rows], self.A[rows], self.B[rows], self.D[rows],
+                          self.c1[rows], self.c2[rows], self.c3[rows])
+
 
 class BatchController:
     """The controllers of :mod:`service.tracking.control` for N candidates, neurons at rest."""
@@ -109,6 +113,12 @@ class BatchController:
         self.beta = np.zeros(n)
         self._e_D_held = np.zeros(n)
         self._e_theta_held = np.zeros(n)
+
+    def take(self, rows: IntArray) -> None:
+        """Keep only these candidates' rows."""
+        self.gains = self.gains.take(rows)
+        self.v_s, self.beta = self.v_s[rows], self.beta[rows]
+        self._e_D_held, self._e_theta_held = self._e_D_held[rows], self._e_theta_held[rows]
 
     def step(self, e_D: Array, e_L: Array, e_theta: Array, v_d: Array, w_d: Array,
              dt_s: float) -> tuple[Array, Array]:
@@ -145,6 +155,11 @@ class BatchLimits:
     max_ang_accel_radps2: Array
     wheel_radius_m: float
     track_width_m: float
+
+    def take(self, rows: IntArray) -> BatchLimits:
+        return BatchLimits(self.max_speed_mps[rows], self.max_turn_rate_radps[rows],
+                           self.max_wheel_speed_radps[rows], self.max_accel_mps2[rows],
+                           self.max_ang_accel_radps2[rows], self.wheel_radius_m, self.track_width_m)
 
 
 def apply_limits(v_c: Array, w_c: Array, v_prev: Array, w_prev: Array, dt_s: float,
@@ -214,6 +229,10 @@ class BatchReference(Protocol):
         """The desired state of step ``k`` (time ``t_s``, ``dt_s`` since the last) for every candidate."""
         ...
 
+    def take(self, rows: IntArray) -> None:
+        """Keep only these candidates' rows."""
+        ...
+
 
 class BatchTrajectory:
     """A trajectory is a function of time alone: tabulated once, by the scalar reference itself,
@@ -230,6 +249,9 @@ class BatchTrajectory:
         self._n = n
         goal = reference.goal
         self.goal_x_m, self.goal_y_m = goal.x_m, goal.y_m
+
+    def take(self, rows: IntArray) -> None:
+        self._n = int(rows.size)
 
     def sample(self, k: int, t_s: float, dt_s: float, x_m: Array, y_m: Array) -> BatchDesired:
         x, y, th, v, w, fin = self._table[k]
@@ -266,6 +288,10 @@ class BatchWaypointPath:
         self.s_robot_m = np.zeros(n)
         self._robot_segment = np.zeros(n, dtype=np.int64)
         self._v_r = np.zeros(n)
+
+    def take(self, rows: IntArray) -> None:
+        self.s_d_m, self.s_robot_m = self.s_d_m[rows], self.s_robot_m[rows]
+        self._robot_segment, self._v_r = self._robot_segment[rows], self._v_r[rows]
 
     def _segment_of(self, s_m: Array) -> IntArray:
         return np.maximum(np.searchsorted(self._start, s_m, side="right") - 1, 0)
@@ -329,6 +355,7 @@ class BatchPlannedPath:
                 self._corner_xy.append(None)
         self.limits = reference.limits
         self.length_m = reference.smooth_length_m
+        self._reach_lo, self._reach_hi = self._reach()
         self.tau_s = reference.tau_s
         self.free_lead_m, self.max_lead_m = reference.free_lead_m, reference.max_lead_m
         self.end_snap_m = reference.END_SNAP_M
@@ -338,6 +365,10 @@ class BatchPlannedPath:
         self.s_robot_m = np.zeros(n)
         self._robot_piece = np.zeros(n, dtype=np.int64)
         self._v_r = np.zeros(n)
+
+    def take(self, rows: IntArray) -> None:
+        self.s_d_m, self.s_robot_m = self.s_d_m[rows], self.s_robot_m[rows]
+        self._robot_piece, self._v_r = self._robot_piece[rows], self._v_r[rows]
 
     def _piece_of(self, s_m: Array) -> IntArray:
         return np.clip(np.searchsorted(self._s_start, s_m, side="right") - 1, 0, len(self._pieces) - 1)
@@ -400,11 +431,28 @@ class BatchPlannedPath:
             best_index[chosen] = index
         self.s_robot_m, self._robot_piece = np.maximum(best_s, self.s_robot_m), best_index
 
+    def _reach(self) -> tuple[Array, Array]:
+        """Where each piece can lower the planned speed: from ``lo`` to ``hi`` of arc length. Beyond,
+        its braking or accelerating curve is above the fastest cap, which no speed exceeds (each
+        point is inside a piece, or at the end where the speed is 0), so skipping it is exact."""
+        a, lag = self.limits.max_accel_mps2, self.limits.actuator_lag_s
+        top = float(self._caps.max())
+        if math.isinf(a) or not math.isfinite(top):
+            return np.full(self._caps.shape, -math.inf), np.full(self._caps.shape, math.inf)
+        excess = (top * top - self._caps * self._caps) / (2.0 * a)
+        braking = (top - self._caps) * lag + excess
+        margin = 1e-6 + 1e-6 * self.length_m
+        return self._s_start - braking * 1.001 - margin, self._s_end + excess * 1.001 + margin
+
     def planned_speed(self, s_m: Array) -> Array:
-        """:func:`service.tracking.speed_profile.planned_speed_mps` per candidate."""
+        """:func:`service.tracking.speed_profile.planned_speed_mps` per candidate (the pieces that
+        cannot lower it left out: see :meth:`_reach`)."""
         a, lag = self.limits.max_accel_mps2, self.limits.actuator_lag_s
         speed = _braking_speed(self.length_m - s_m, 0.0, a, lag)
-        for s_start, s_end, cap in zip(self._s_start, self._s_end, self._caps, strict=True):
+        lo, hi = self._reach_lo, self._reach_hi
+        near = np.flatnonzero((hi >= float(s_m.min())) & (lo <= float(s_m.max())))
+        for j in near:
+            s_start, s_end, cap = self._s_start[j], self._s_end[j], self._caps[j]
             behind = s_end <= s_m
             inside = ~behind & (s_start <= s_m)
             limit = np.where(behind, _accelerating_speed(s_m - s_end, cap, a),
@@ -478,6 +526,9 @@ class BatchPathDistance:
         self.window_m = window_m
         self.s_m = np.zeros(n)
         self._first = True
+
+    def take(self, rows: IntArray) -> None:
+        self.s_m = self.s_m[rows]
 
     def _segment_of(self, s_m: Array) -> IntArray:
         return np.clip(np.searchsorted(self._start, s_m, side="right") - 1, 0, self._len.size - 1)
