@@ -522,6 +522,10 @@ def run(args: argparse.Namespace) -> int:
     show = not args.no_progress and not args.json and sys.stderr.isatty()
     result, candidates, stage1, _best, _top = tune(config, name, paths, args.candidates, args.seed,
                                                   args.max_dv_per_step, args.max_jerk, show)
+    if result.candidates_evaluated == 0:
+        print("neurotrack tune: stopped before any candidate had run every path: nothing to choose from",
+              file=sys.stderr)
+        return 1
     stem = args.config.stem if args.config is not None else "default"
     png = args.png or Path("out") / f"tune-{stem}.png"
     plot_tradeoff(result, candidates, stage1, result.chosen["gains"], png)

@@ -122,3 +122,25 @@ def test_a_candidate_that_blows_up_is_marked_failed_and_stops_counting() -> None
     assert not result.failed[0] and result.arrived[0]
     assert result.failed[1] and not result.arrived[1]
     assert result.steps[1] < result.steps[0]
+
+
+def test_the_pruned_corner_search_finds_the_scalar_closest_sample() -> None:
+    """The batch searches a corner's samples in blocks and falls back to all of them when unsure: it
+    must pick the sample the scalar loop picks, for points on, near and far from the curve."""
+    from service.tracking.batch import BatchPlannedPath
+    from service.tracking.speed_profile import CornerPiece
+
+    reference = planned_scenario(0.05).reference
+    assert isinstance(reference, PlannedWaypointPath)
+    batch = BatchPlannedPath(reference, 1)
+    rng = np.random.default_rng(5)
+    corners = [(i, p) for i, p in enumerate(reference.pieces) if isinstance(p, CornerPiece)]
+    assert corners
+    for index, piece in corners:
+        xs, ys = np.array(piece.xs), np.array(piece.ys)
+        for spread_m in (0.0, 0.01, 0.3, 5.0):
+            picks = rng.integers(0, xs.size, 300)
+            px, py = xs[picks] + rng.normal(0, spread_m, 300), ys[picks] + rng.normal(0, spread_m, 300)
+            got = batch._closest_sample(index, px, py)
+            want = [round(piece.closest_along_m(x, y) / piece.ds_m) for x, y in zip(px, py, strict=True)]
+            assert got.tolist() == want

@@ -29,6 +29,8 @@ BoolArray = npt.NDArray[np.bool_]
 ControllerKind = Literal["discrete", "neurodynamic", "backstepping"]
 _TWO_PI = 2.0 * math.pi
 _SMALL_DTHETA_RAD = 1e-6  # as service.tracking.kinematics
+#: Samples per block in the search for the closest point of a corner's curve.
+_BLOCK = 16
 
 
 def wrap_angle_rad(angle_rad: Array) -> Array:
@@ -356,6 +358,7 @@ class BatchPlannedPath:
         self.limits = reference.limits
         self.length_m = reference.smooth_length_m
         self._reach_lo, self._reach_hi = self._reach()
+        self._block_cache: dict[int, tuple[Array, Array, Array]] = {}
         self.tau_s = reference.tau_s
         self.free_lead_m, self.max_lead_m = reference.free_lead_m, reference.max_lead_m
         self.end_snap_m = reference.END_SNAP_M
@@ -413,8 +416,7 @@ class BatchPlannedPath:
             px, py = x[rows], y[rows]
             if isinstance(piece, CornerPiece):
                 xs, ys = self._corner_xy[index]  # type: ignore[misc]
-                d_sq = (xs[None, :] - px[:, None]) ** 2 + (ys[None, :] - py[:, None]) ** 2
-                along = np.argmin(d_sq, axis=1) * piece.ds_m
+                along = self._closest_sample(index, px, py) * piece.ds_m
                 position = np.minimum(np.maximum(along, 0.0), piece.length_m) / piece.ds_m
                 j = np.minimum(position.astype(np.int64), len(piece.xs) - 2)
                 f = position - j
@@ -443,6 +445,45 @@ class BatchPlannedPath:
         braking = (top - self._caps) * lag + excess
         margin = 1e-6 + 1e-6 * self.length_m
         return self._s_start - braking * 1.001 - margin, self._s_end + excess * 1.001 + margin
+
+    def _blocks(self, index: int) -> tuple[Array, Array, Array]:
+        """A corner's samples in blocks of ``_BLOCK``: each block's centre and radius."""
+        cached = self._block_cache.get(index)
+        if cached is None:
+            xs, ys = self._corner_xy[index]  # type: ignore[misc]
+            starts = np.arange(0, xs.size, _BLOCK)
+            cx = np.add.reduceat(xs, starts) / np.diff(np.append(starts, xs.size))
+            cy = np.add.reduceat(ys, starts) / np.diff(np.append(starts, xs.size))
+            block_of = np.arange(xs.size) // _BLOCK
+            r = np.zeros(starts.size)
+            np.maximum.at(r, block_of, np.hypot(xs - cx[block_of], ys - cy[block_of]))
+            cached = (cx, cy, r * (1.0 + 1e-9) + 1e-12)
+            self._block_cache[index] = cached
+        return cached
+
+    def _closest_sample(self, index: int, px: Array, py: Array) -> IntArray:
+        """The index of each point's closest sample of a corner: the first smallest squared
+        distance, as :meth:`CornerPiece.closest_along_m`'s loop finds it. Searched in the three
+        blocks about the nearest block centre; a point for which any other block could hold a
+        sample as close (by its centre's distance less its radius) is searched in full."""
+        xs, ys = self._corner_xy[index]  # type: ignore[misc]
+        cx, cy, r = self._blocks(index)
+        to_centre = np.hypot(cx[None, :] - px[:, None], cy[None, :] - py[:, None])
+        nearest = np.argmin(to_centre, axis=1)
+        first_block = np.maximum(nearest - 1, 0)
+        window = np.minimum(first_block[:, None] * _BLOCK + np.arange(3 * _BLOCK), xs.size - 1)
+        d_sq = (xs[window] - px[:, None]) ** 2 + (ys[window] - py[:, None]) ** 2
+        pick = np.argmin(d_sq, axis=1)
+        rows = np.arange(px.size)
+        best, best_sq = window[rows, pick], d_sq[rows, pick]
+        blocks = np.arange(cx.size)
+        in_window = (blocks >= first_block[:, None]) & (blocks <= first_block[:, None] + 2)
+        bound = np.where(in_window, np.inf, to_centre - r)
+        unsure = np.flatnonzero(np.min(bound, axis=1) <= np.sqrt(best_sq) * (1.0 + 1e-9) + 1e-12)
+        if unsure.size:
+            full = (xs[None, :] - px[unsure, None]) ** 2 + (ys[None, :] - py[unsure, None]) ** 2
+            best[unsure] = np.argmin(full, axis=1)
+        return np.asarray(best, dtype=np.int64)
 
     def planned_speed(self, s_m: Array) -> Array:
         """:func:`service.tracking.speed_profile.planned_speed_mps` per candidate (the pieces that

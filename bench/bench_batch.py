@@ -1,0 +1,127 @@
+"""The batch simulator's speed, against the scalar runner in the same process.
+
+Prints:
+
+1. the scalar lock-step runner (sim/scenario.py) on paper-discrete: simulated time over wall time,
+   best of 5 (target >= 1000x real time), and its steps per second: the baseline;
+2. the batch runner (sim/batch.py) on the first 4 s of paper-discrete (section V's reference, the
+   ideal plant) for N = 1 ... 100,000 candidates: candidate-steps per second (candidate-steps =
+   candidates x 10 ms steps; target >= 10 million on one core) and the ratio to the scalar baseline;
+3. the same on the daemon's own setting: the planned reference (speed profile) on the demo loop,
+   the realistic plant (50 ms lag, wheel limits, slip, encoder noise, odometry);
+4. with ``--tune``: ``neurotrack tune`` on config/rover-can.yaml (target: >= 10,000 candidates x
+   the benchmark paths in under a minute), its wall time and candidate-steps per second.
+
+numpy runs on one thread here (``OPENBLAS_NUM_THREADS=1`` is set below before numpy loads; the batch
+math is element-wise and uses no BLAS anyway). Run: python bench/bench_batch.py [--tune]
+[--max-n 100000]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+
+from service.config import CONFIG_DIR, load_daemon_config, load_waypoints
+from service.scenarios import shipped_scenario
+from service.tracking.control import DiscretePathController, NeurodynamicGains, ShuntingParams
+from service.tracking.limits import RoverLimits
+from service.tracking.paths import PlannedWaypointPath
+from service.tracking.speed_profile import ProfileLimits
+from service.tracking.types import Pose2D
+from sim.batch import batch_run_of, run_batch
+from sim.plant import PlantParams
+from sim.scenario import Scenario, run_scenario
+
+WINDOW_S = 4.0
+
+
+def scalar_baseline() -> tuple[float, float]:
+    """(x real time, steps/s) of the scalar runner on paper-discrete, best of 5."""
+    best_s, steps, simulated = float("inf"), 0, 0.0
+    for _ in range(5):
+        scenario = shipped_scenario("paper-discrete")
+        started = time.perf_counter()
+        result = run_scenario(scenario)
+        best_s = min(best_s, time.perf_counter() - started)
+        steps, simulated = len(result.steps), result.steps[-1].t_s
+    return simulated / best_s, steps / best_s
+
+
+def planned_demo() -> Scenario:
+    limits = RoverLimits(max_speed_mps=1.2, max_turn_rate_radps=2.5, max_wheel_speed_radps=15.0, max_accel_mps2=2.0,
+                         max_ang_accel_radps2=6.0, wheel_radius_m=0.1, track_width_m=0.5)
+    points = load_waypoints(CONFIG_DIR / "paths" / "demo.yaml")
+    reference = PlannedWaypointPath(points, 1.0, 0.5, ProfileLimits.from_rover(limits, 1.0, 0.05, 0.05))
+    plant = PlantParams(wheel_radius_m=0.1, track_width_m=0.5, motor_time_constant_s=0.05, max_wheel_speed_radps=15.0,
+                        max_wheel_accel_radps2=25.0, slip_fraction=0.01, slip_std=0.005, encoder_counts_per_rev=4096,
+                        encoder_noise_rad=0.0005, seed=1)
+    return Scenario(name="planned-demo", reference=reference,
+                    controller=DiscretePathController(NeurodynamicGains(2.0, 6.0, ShuntingParams(5.0, 3.0, 3.0))),
+                    limits=limits, plant=plant, initial_pose=Pose2D(*points[0], 0.0), dt_s=0.01, duration_s=60.0,
+                    goal_tolerance_m=0.05, odometry=True)
+
+
+def batch_rate(make: object, n: int) -> float:
+    """Candidate-steps per second of N identical candidates over the first WINDOW_S seconds, best of 3
+    (of 1 for the largest N)."""
+    assert callable(make)
+    best = 0.0
+    for _ in range(3 if n <= 10_000 else 1):
+        run = dataclasses.replace(batch_run_of(make(), n), duration_s=WINDOW_S)
+        started = time.perf_counter()
+        result = run_batch(run)
+        best = max(best, result.candidate_steps / (time.perf_counter() - started))
+    return best
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tune", action="store_true", help="also time neurotrack tune on config/rover-can.yaml")
+    parser.add_argument("--candidates", type=int, default=10_000, help="for --tune (default 10000)")
+    parser.add_argument("--max-n", type=int, default=100_000, help="largest batch (default 100000)")
+    args = parser.parse_args()
+
+    realtime, scalar_steps_per_s = scalar_baseline()
+    print(f"scalar runner, paper-discrete: {realtime:7.0f}x real time ({scalar_steps_per_s / 1e3:.1f} k steps/s), "
+          f"target >= 1000x: {'met' if realtime >= 1000 else f'missed by {1000 / realtime:.2f}x'}")
+    print()
+    sizes = [n for n in (1, 10, 100, 1_000, 10_000, 100_000) if n <= args.max_n]
+    def paper_discrete() -> Scenario:
+        return shipped_scenario("paper-discrete")
+
+    for title, make in (("paper-discrete (section V reference, ideal plant)", paper_discrete),
+                        ("demo loop, planned reference, realistic plant + odometry", planned_demo)):
+        print(f"batch runner, {title}, first {WINDOW_S:g} s:")
+        print(f"{'N':>8} {'M cand-steps/s':>15} {'x scalar':>10}")
+        best_n, best_rate = 1, 0.0
+        for n in sizes:
+            rate = batch_rate(make, n)
+            if rate > best_rate:
+                best_n, best_rate = n, rate
+            print(f"{n:>8} {rate / 1e6:>15.2f} {rate / scalar_steps_per_s:>10.1f}")
+        verdict = "met" if best_rate >= 10e6 else f"missed by {10e6 / best_rate:.1f}x"
+        print(f"best: {best_rate / 1e6:.2f} M candidate-steps/s at N = {best_n}; target >= 10 M: {verdict}")
+        print()
+
+    if args.tune:
+        from service.tune import benchmark_paths, tune
+        config, _, _ = load_daemon_config(Path(CONFIG_DIR / "rover-can.yaml"))
+        started = time.perf_counter()
+        result, *_ = tune(config, "config/rover-can.yaml", benchmark_paths(), args.candidates, 0, None, None, False)
+        elapsed = time.perf_counter() - started
+        print(f"neurotrack tune config/rover-can.yaml: {result.candidates_evaluated} candidates x "
+              f"{len(result.paths)} paths + {len(result.variations)} variations of the finalists: {elapsed:.1f} s, "
+              f"{result.candidate_steps / elapsed / 1e6:.2f} M candidate-steps/s; target < 60 s: "
+              f"{'met' if elapsed < 60 else f'missed by {elapsed / 60:.1f}x'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,80 @@
+"""neurotrack tune end to end: a small search on a short path, its JSON, its plot, Ctrl-C."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+from service.cli import main
+from service.config import DaemonConfig, parse_model
+
+CONFIG = {
+    "rover": {"wheel_radius_m": 0.1, "track_width_m": 0.5, "actuator_lag_s": 0.05,
+              "limits": {"max_speed_mps": 1.0, "max_turn_rate_radps": 2.0, "max_wheel_speed_mps": 1.5,
+                         "max_accel_mps2": 1.0, "max_ang_accel_radps2": 3.0}},
+    "control": {"controller": {"kind": "discrete", "A": 10.0, "B": 3.0, "D": 3.0, "k2": 2.0, "k3": 2.0},
+                "path": {"kind": "waypoints", "file": "path.yaml", "v0_mps": 0.8}},
+}
+
+
+def write_rover(tmp_path: Path) -> tuple[Path, Path]:
+    path = tmp_path / "path.yaml"
+    path.write_text(yaml.safe_dump({"frame": "local_ned", "points": [[0.0, 0.0], [2.5, 0.0], [2.5, 2.5]]}))
+    config = tmp_path / "rover.yaml"
+    config.write_text(yaml.safe_dump(CONFIG))
+    return config, path
+
+
+def test_tune_prints_a_snippet_that_is_a_valid_config_and_no_worse_than_the_current(
+        tmp_path: Path, capsys: object) -> None:
+    config, path = write_rover(tmp_path)
+    png = tmp_path / "tradeoff.png"
+    code = main(["tune", "--config", str(config), "--path", str(path), "--candidates", "24", "--json",
+                 "--png", str(png)])
+    assert code == 0
+    out = capsys.readouterr().out  # type: ignore[attr-defined]
+    result = json.loads(out)
+    assert "worst case" in result["objective"] and "jerk" in result["objective"]
+    assert not result["stopped_early"]
+    assert result["candidates_evaluated"] == 24
+    assert result["variations"] == ["nominal", "slow-actuator", "weak-accel", "seed"]
+    current, chosen = result["current"]["figures"], result["chosen"]["figures"]
+    # The current gains are among the candidates and the bounds are theirs: the choice is no worse.
+    assert chosen["objective_m"] <= current["objective_m"] + 1e-12
+    assert chosen["peak_jerk_mps3"] <= current["peak_jerk_mps3"] + 1e-6
+    assert chosen["all_arrived"]
+    # The snippet pastes into the config and parses as the daemon's schema.
+    snippet = yaml.safe_load(result["snippet"].replace("{...,", "{"))
+    merged = {**CONFIG, "control": {**CONFIG["control"], "controller": snippet["control"]["controller"]}}
+    parsed = parse_model(DaemonConfig, merged, "snippet")
+    assert float(f"{result['chosen']['gains']['A']:.3g}") == parsed.control.controller.A
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_ctrl_c_stops_the_search_cleanly(tmp_path: Path) -> None:
+    """SIGINT during the search: the command ends by itself with the best found so far, or says that
+    nothing had been evaluated yet; never a traceback."""
+    config, path = write_rover(tmp_path)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    process = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "tune", "--config", str(config), "--path", str(path),
+         "--candidates", "4000", "--json", "--png", str(tmp_path / "t.png")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=Path(__file__).parents[1])
+    time.sleep(8.0)  # into the search (how far it got does not matter)
+    process.send_signal(signal.SIGINT)
+    out, err = process.communicate(timeout=120)
+    assert "Traceback" not in err
+    if process.returncode == 0:
+        result = json.loads(out)
+        assert result["stopped_early"]
+        assert 0 < result["candidates_evaluated"] < 4000
+    else:
+        assert process.returncode == 1
+        assert "stopped before any candidate" in err
