@@ -74,7 +74,8 @@ def test_ctrl_c_stops_the_search_cleanly(tmp_path: Path) -> None:
     if process.returncode == 0:
         result = json.loads(out)
         assert result["stopped_early"]
-        assert 0 < result["candidates_evaluated"] < 4000
+        assert 0 < result["candidates_evaluated"] <= 4000
+        assert "nominal rover only" in result["checked"]  # the finalists' check over the variations was cut
     else:
         assert process.returncode == 1
         assert "stopped before any candidate" in err
