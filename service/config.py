@@ -457,10 +457,11 @@ class ControlConfig(Model):
     rate_hz: Annotated[float, Field(gt=0.0, le=1000.0)] = Field(
         100.0, description="Control loop rate on a drift-free monotonic schedule.")
     controller: ControllerConfig = Field(
-        ControllerConfig(kind="discrete", A=5.0, B=3.0, D=3.0, k2=2.0, k3=6.0),
-        description="The discrete-path law (27)-(30). The defaults here are tuned for a rover with its limits on: "
-        "the paper's A=10, k3=2 leave the heading neuron at 0.3x the heading error and a lateral error "
-        "after a corner that decays slowly (see config/scenarios for the paper's own gains).")
+        ControllerConfig(kind="discrete", A=4.52, B=2.79, D=2.79, k2=5.72, k3=7.09),
+        description="The discrete-path law (27)-(30). The defaults are the embedded rover's tuned gains "
+        "(neurotrack tune, no --config: the worst cross-track max over the benchmark paths and four rover "
+        "variations 0.118 m against the hand-picked A=5, k3=6's 0.197 m, at the same per-step dv and jerk); "
+        "the paper's own gains are in config/scenarios. Tune your rover's with neurotrack tune --config.")
     path: DaemonPathConfig = Field(
         WaypointReference(kind="waypoints", file="paths/demo.yaml", v0_mps=0.8, tau_s=0.5, tau2_m=0.5),
         description="What to track.")
