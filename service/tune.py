@@ -315,36 +315,51 @@ def _duration_s(path: TunePath, rover: Rover) -> float:
 
 def evaluate(rover: Rover, candidates: Candidates, paths: Sequence[TunePath], variation_set: Sequence[Variation],
              progress: Progress, stop: list[bool]) -> tuple[Figures, bool, int]:
-    """Every candidate on every path and variation; worst cases. Returns the figures, whether every
-    run finished (False when stopped), and the candidate-steps simulated."""
+    """Every candidate on every path and variation; worst cases. One batch per corner tolerance
+    and path, the variations stacked as rows of it (each row its own plant). Returns the figures,
+    whether every run finished (False when stopped), and the candidate-steps simulated."""
     figures = Figures.empty(candidates.n)
     steps_total = 0
+    n_var = len(variation_set)
     for tolerance in sorted(set(candidates.corner_tolerance_m.tolist())):
         rows = np.flatnonzero(candidates.corner_tolerance_m == tolerance)
         group = candidates.take(rows)
         n = group.n
-        gains = BatchGains.neuro("discrete", group.k2, group.k3, group.A, group.B, group.B)
-        for variation in variation_set:
-            for path in paths:
-                if stop[0]:
-                    return figures, False, steps_total
-                progress.label = f"{path.name} {variation.name} tol {tolerance:g}"
-                dt_s = rover.dt_s
-                run = BatchRun(reference=rover.reference(path, tolerance), gains=gains, limits=rover.limits(n),
-                               plant=rover.plant(variation, n), initial_pose=path.start, dt_s=dt_s,
-                                              duration_s=_duration_s(path, rover),
-                               goal_tolerance_m=rover.config.control.goal_tolerance_m, odometry=True)
+        stacked = np.tile(np.arange(n), n_var)
+        gains = BatchGains.neuro("discrete", group.k2[stacked], group.k3[stacked], group.A[stacked],
+                                 group.B[stacked], group.B[stacked])
+        plants = [rover.plant(variation, n) for variation in variation_set]
+        plant = BatchPlantParams(plants[0].wheel_radius_m, plants[0].track_width_m, *(
+            np.concatenate([getattr(p, name) for p in plants]) for name in (
+                "motor_time_constant_s", "max_wheel_speed_radps", "max_wheel_accel_radps2", "slip_fraction",
+                "slip_std", "encoder_counts_per_rev", "encoder_noise_rad", "seed")))
+        for path in paths:
+            if stop[0]:
+                return figures, False, steps_total
+            progress.label = f"{path.name} tol {tolerance:g}"
+            dt_s = rover.dt_s
+            run = BatchRun(reference=rover.reference(path, tolerance), gains=gains, limits=rover.limits(n * n_var),
+                           plant=plant, initial_pose=path.start, dt_s=dt_s, duration_s=_duration_s(path, rover),
+                           goal_tolerance_m=rover.config.control.goal_tolerance_m, odometry=True)
 
-                def on_progress(k: int, _total: int, n: int = n) -> None:
-                    progress.update(k * n)
+            def on_progress(k: int, _total: int, rows_in_batch: int = n * n_var) -> None:
+                progress.update(k * rows_in_batch)
 
-                result = run_batch(run, on_progress=on_progress, should_stop=lambda: stop[0])
-                if stop[0]:
-                    return figures, False, steps_total
-                figures.add(rows, result, not path.starts_off_path)
-                steps_total += result.candidate_steps
-                progress.finish_batch(n * _duration_s(path, rover) / dt_s)
+            result = run_batch(run, on_progress=on_progress, should_stop=lambda: stop[0])
+            if stop[0]:
+                return figures, False, steps_total
+            for v in range(n_var):
+                figures.add(rows, _rows_of(result, slice(v * n, (v + 1) * n)), not path.starts_off_path)
+            steps_total += result.candidate_steps
+            progress.finish_batch(n * n_var * _duration_s(path, rover) / dt_s)
     return figures, True, steps_total
+
+
+def _rows_of(result: BatchResult, rows: slice) -> BatchResult:
+    """The figures of some rows of a batch."""
+    fields: dict[str, Any] = {name: (value[rows] if isinstance(value, np.ndarray) else value)
+              for name, value in vars(result).items() if name != "trace"}
+    return BatchResult(**fields)
 
 
 def current_gains(config: DaemonConfig) -> dict[str, float]:
