@@ -115,9 +115,10 @@ class Variation:
     seed: int
 
 
-def variations(lag_s: float) -> list[Variation]:
-    """The nominal rover, a slower actuator, a weaker acceleration, another noise seed."""
-    return [Variation("nominal", lag_s, 1.0, 1), Variation("slow-actuator", lag_s + 0.1, 1.0, 2),
+def variations(lag_s: float, extra_lag_s: float = 0.1) -> list[Variation]:
+    """The nominal rover, a slower actuator (by ``extra_lag_s``, the reference not told of it), a
+    weaker acceleration, another noise seed."""
+    return [Variation("nominal", lag_s, 1.0, 1), Variation("slow-actuator", lag_s + extra_lag_s, 1.0, 2),
             Variation("weak-accel", lag_s, 0.7, 3), Variation("seed", lag_s, 1.0, 4)]
 
 
@@ -369,7 +370,8 @@ def current_gains(config: DaemonConfig) -> dict[str, float]:
 
 
 def tune(config: DaemonConfig, config_name: str, paths: Sequence[TunePath], n_candidates: int, seed: int,
-         dv_bound: float | None, jerk_bound: float | None, show_progress: bool) -> tuple[TuneResult, Candidates,
+         dv_bound: float | None, jerk_bound: float | None, show_progress: bool,
+         extra_lag_s: float = 0.1) -> tuple[TuneResult, Candidates,
                                                                                          Figures, int, Array]:
     if config.control.controller.kind != "discrete":
         raise ConfigError(f"{config_name}: control.controller.kind is {config.control.controller.kind!r}; "
@@ -378,7 +380,7 @@ def tune(config: DaemonConfig, config_name: str, paths: Sequence[TunePath], n_ca
     rng = np.random.default_rng(seed)
     current = current_gains(config)
     candidates = random_candidates(n_candidates, current, rng)
-    variation_set = variations(rover.lag_s)
+    variation_set = variations(rover.lag_s, extra_lag_s)
     per_candidate = sum(_duration_s(p, rover) / rover.dt_s for p in paths)
     estimate = per_candidate * (n_candidates + STAGE2_CANDIDATES * len(variation_set))
     progress = Progress(estimate, show_progress)
@@ -522,6 +524,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="bound on the worst per-step velocity change, m/s (default: the current config's)")
     parser.add_argument("--max-jerk", type=float, default=None,
                         help="bound on the worst peak jerk, m/s^3 (default: the current config's)")
+    parser.add_argument("--extra-lag", type=float, default=0.1,
+                        help="how much slower the slow-actuator variation's lag is than the config's, s "
+                        "(default 0.1)")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     parser.add_argument("--png", type=Path, default=None,
                         help="where the trade-off plot goes (default: out/tune-CONFIG.png)")
@@ -533,10 +538,12 @@ def run(args: argparse.Namespace) -> int:
     name = str(args.config) if args.config is not None else "embedded default"
     if args.candidates < 1:
         raise ConfigError(f"--candidates must be >= 1, got {args.candidates}")
+    if not args.extra_lag >= 0.0:
+        raise ConfigError(f"--extra-lag must be >= 0 s, got {args.extra_lag}")
     paths = [path_from_file(p) for p in args.path] if args.path else benchmark_paths()
     show = not args.no_progress and not args.json and sys.stderr.isatty()
     result, candidates, stage1, _best, _top = tune(config, name, paths, args.candidates, args.seed,
-                                                  args.max_dv_per_step, args.max_jerk, show)
+                                                  args.max_dv_per_step, args.max_jerk, show, args.extra_lag)
     if result.candidates_evaluated == 0:
         print("neurotrack tune: stopped before any candidate had run every path: nothing to choose from",
               file=sys.stderr)
