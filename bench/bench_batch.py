@@ -106,7 +106,7 @@ def main() -> None:
             rate = batch_rate(make, n)
             if rate > best_rate:
                 best_n, best_rate = n, rate
-            print(f"{n:>8} {rate / 1e6:>15.2f} {rate / scalar_steps_per_s:>10.1f}")
+            print(f"{n:>8} {rate / 1e6:>15.4f} {rate / scalar_steps_per_s:>10.2f}")
         verdict = "met" if best_rate >= 10e6 else f"missed by {10e6 / best_rate:.1f}x"
         print(f"best: {best_rate / 1e6:.2f} M candidate-steps/s at N = {best_n}; target >= 10 M: {verdict}")
         print()
