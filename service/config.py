@@ -461,7 +461,9 @@ class ControlConfig(Model):
         description="The discrete-path law (27)-(30). The defaults are the embedded rover's tuned gains "
         "(neurotrack tune, no --config: the worst cross-track max over the benchmark paths and four rover "
         "variations 0.118 m against the hand-picked A=5, k3=6's 0.197 m, at the same per-step dv and jerk); "
-        "the paper's own gains are in config/scenarios. Tune your rover's with neurotrack tune --config.")
+        "they suit a rover with little actuator lag (on bench/bench_tracking.py's 0.4 s-lag plant the hand-picked "
+        "ones do better): tune a laggy rover's with neurotrack tune --config. The paper's own gains are in "
+        "config/scenarios.")
     path: DaemonPathConfig = Field(
         WaypointReference(kind="waypoints", file="paths/demo.yaml", v0_mps=0.8, tau_s=0.5, tau2_m=0.5),
         description="What to track.")
