@@ -175,10 +175,12 @@ def test_an_unwritable_log_directory_is_refused_at_start_when_recording_must_wor
 
 def test_a_rover_left_beside_its_goal_ends_the_run_with_the_distance_named() -> None:
     # The paper's profile on a 90-degree corner 1 m before the stop: the rover cuts it, and at
-    # the stop no forward speed is left to close the lateral error.
+    # the stop no forward speed is left to close the lateral error. (With gains that turn harder,
+    # such as the tuned defaults, this rover makes the corner: the soft ones keep the case.)
     summary, observer, config = run(straight_config(control={
         "path": {"kind": "waypoints", "points": [[0.0, 0.0], [2.0, 0.0], [2.0, 1.0]], "v0_mps": 0.6,
                  "profile": "paper"},
+        "controller": {"kind": "discrete", "A": 5.0, "B": 3.0, "D": 3.0, "k2": 2.0, "k3": 6.0},
         "finish_timeout_s": 3.0}))
     assert summary.exit_code == 1
     assert any("m from the goal after 3 s" in cause for cause in summary.failsafes), summary.failsafes
