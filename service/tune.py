@@ -477,6 +477,9 @@ def print_report(result: TuneResult, profile: str) -> None:
     if not result.chosen["feasible"]:
         print("no candidate met the bounds better than the current gains: keep them")
         return
+    if all(abs(result.chosen["gains"][k] - g[k]) < 1e-12 for k in g):
+        print("the current gains are the best found: keep them")
+        return
     print("tuned, ready to paste into the config:")
     print()
     print(snippet(result.chosen["gains"], profile))
