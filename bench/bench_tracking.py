@@ -28,11 +28,12 @@ import argparse
 import math
 from dataclasses import dataclass
 
-from service.config import CONFIG_DIR, ControllerConfig, DaemonConfig, RoverConfig, load_waypoints
+from service.config import ControllerConfig, DaemonConfig, RoverConfig
 from service.tracking.control import Controller
 from service.tracking.paths import PlannedWaypointPath, Reference, WaypointPath
 from service.tracking.speed_profile import ProfileLimits
 from service.tracking.types import Pose2D
+from service.tune import benchmark_paths
 from sim.plant import PlantParams
 from sim.scenario import Scenario, run_scenario
 
@@ -54,12 +55,6 @@ def realistic_plant(lag_s: float, seed: int) -> PlantParams:
                        slip_std=0.005, encoder_counts_per_rev=4096, encoder_noise_rad=0.0005, seed=seed)
 
 
-def figure_eight_points(size_m: float = 3.0, n: int = 64) -> list[tuple[float, float]]:
-    """A figure-eight (lemniscate of Gerono) as a polyline, traced once from its centre."""
-    return [(size_m * math.sin(2 * math.pi * i / n), size_m * math.sin(2 * math.pi * i / n)
-             * math.cos(2 * math.pi * i / n)) for i in range(n + 1)]
-
-
 @dataclass(frozen=True)
 class BenchPath:
     name: str
@@ -68,17 +63,13 @@ class BenchPath:
     has_corners: bool
 
 
+#: The benchmark paths with corners (where the lowest cross-track max is the target).
+CORNER_PATHS = {"demo-loop", "paper-discrete", "zigzag-90-135"}
+
+
 def bench_paths() -> list[BenchPath]:
-    demo = load_waypoints(CONFIG_DIR / "paths" / "demo.yaml")
-    discrete = load_waypoints(CONFIG_DIR / "paths" / "paper-discrete.yaml")
-    zigzag = [(0.0, 0.0), (4.0, 0.0), (4.0, 4.0), (8.0, 4.0), (5.17, 1.17), (9.17, 1.17)]  # 90 and 135 degrees
-    return [
-        BenchPath("demo-loop", demo, Pose2D(*demo[0], 0.0), True),
-        BenchPath("paper-discrete", discrete, Pose2D(*discrete[0], 0.0), True),
-        BenchPath("zigzag-90-135", zigzag, Pose2D(0.0, 0.0, 0.0), True),
-        BenchPath("figure-eight", figure_eight_points(), Pose2D(0.0, 0.0, math.atan2(1.0, 1.0)), False),
-        BenchPath("large-error", [(0.0, 0.0), (12.0, 0.0)], Pose2D(-2.0, 1.5, math.pi), False),
-    ]
+    """The tuner's benchmark set (service.tune), one definition for both."""
+    return [BenchPath(path.name, path.points, path.start, path.name in CORNER_PATHS) for path in benchmark_paths()]
 
 
 TRACKERS = ["default", "paper-exact", "backstepping", "pure-pursuit", "stanley"]
