@@ -29,13 +29,15 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
 from service.tracking.telemetry import TrackerStep
+
+if TYPE_CHECKING:  # matplotlib loads only when a figure is drawn, not with review's types
+    from matplotlib.figure import Figure
 from service.tracking.types import WheelFeedback
 
 FloatArray = npt.NDArray[np.float64]
@@ -167,6 +169,9 @@ def plot_data_from_steps(steps: Sequence[TrackerStep], title: str, feedback: Seq
 
 
 def _new_figure(size: tuple[float, float]) -> Figure:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     figure = Figure(figsize=size, dpi=_DPI, layout="constrained")
     FigureCanvasAgg(figure)
     return figure
