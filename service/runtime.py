@@ -329,8 +329,15 @@ class ControlLoop:
             # The last stage before the wheels: from the command actually sent before, over the time
             # actually elapsed (a no-op while every cycle steps the tracker; after a hold on a stale
             # pose the tracker's own limiter would count the held time as time to accelerate).
-            sent = apply_limits(step.v_c_mps, step.w_c_radps, self._last_command, max(now - self._last_command_s, 0.0),
-                                self.limits).twist
+            final = apply_limits(step.v_c_mps, step.w_c_radps, self._last_command,
+                                 max(now - self._last_command_s, 0.0), self.limits)
+            sent = final.twist
+            if sent != Twist2D(step.v_c_mps, step.w_c_radps):
+                # The step records what was sent, so its metrics judge the wheels' real commands.
+                step.v_c_mps, step.w_c_radps = sent.v_mps, sent.w_radps
+                step.wheels = wheel_speeds_from_twist(sent.v_mps, sent.w_radps, self.config.rover.wheel_radius_m,
+                                                      self.config.rover.track_width_m)
+                step.limited_by = tuple(dict.fromkeys(step.limited_by + final.limited_by))
             tracker.last_command = sent
             self._send(sent.v_mps, sent.w_radps, now)
             self.telemetry.write_step(step)
