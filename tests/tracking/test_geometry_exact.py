@@ -141,7 +141,8 @@ def test_a_window_follows_a_crossing_path_in_order() -> None:
     path = Polyline(CROSSING)
     # (2, 0.1): 0.1 m right of the first leg at s = 2, but on the last leg (s = 9.9) itself.
     everywhere = path.project(2.0, 0.1)
-    assert (everywhere.segment, everywhere.s_m, everywhere.distance_m) == (3, pytest.approx(9.9), pytest.approx(0.0, abs=1e-12))
+    assert (everywhere.segment, everywhere.s_m) == (3, pytest.approx(9.9))
+    assert everywhere.distance_m == pytest.approx(0.0, abs=1e-12)
     assert path.project(2.0, 0.1, near_s_m=2.0) == everywhere  # an infinite window is global
     near_start = path.project(2.0, 0.1, near_s_m=2.0, window_m=1.0)
     assert (near_start.segment, near_start.s_m, near_start.distance_m) == (0, 2.0, pytest.approx(0.1))

@@ -48,6 +48,7 @@ def test_every_path_metric_of_a_hand_built_run() -> None:
     assert m["corner_overshoot_m"] == pytest.approx(0.2, abs=1e-15)
     assert m["corner_sign_changes_max"] == 2
     assert m["steps"] == 10
+    assert m["lateral_to_desired_rms_m"] == m["rms_cross_track_m"] == 0.0
 
 
 def test_the_accumulator_matches_the_batch_at_every_step() -> None:
@@ -81,6 +82,8 @@ def test_a_corner_kept_inside_has_zero_overshoot_and_zero_changes() -> None:
 def test_the_dead_band_is_one_centimetre_and_its_edge_has_no_sign() -> None:
     assert SIGN_DEAD_BAND_M == 0.01
     m = tracking_metrics(path_steps([(0.05, 0.0), (-0.01, 0.01), (0.05, 0.0), (0.01, 0.0), (0.05, 0.0)]))
+    assert m["corner_sign_changes_max"] == 0
+    m = tracking_metrics(path_steps([(-0.05, 0.05), (0.01, 0.0), (-0.05, 0.05)]))
     assert m["corner_sign_changes_max"] == 0
     m = tracking_metrics(path_steps([(-0.05, 0.05), (0.0101, 0.0), (-0.0101, 0.0101)]))
     assert m["corner_sign_changes_max"] == 2
