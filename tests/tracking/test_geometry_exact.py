@@ -137,6 +137,31 @@ def test_behind_a_later_legs_start_the_side_is_across_the_corner_mean() -> None:
     assert (p.segment, p.s_m, p.distance_m) == (1, 4.0, pytest.approx(-math.sqrt(1.25)))
 
 
+def test_past_an_inner_legs_end_the_side_is_across_that_vertexs_mean() -> None:
+    # North 2, east 2, north 2 (a left turn at (2, 2)). Only the second leg in the window:
+    # (3, 2.5) is past its end, (1, 0.5) from the vertex (2, 2); the mean of east and north is
+    # north-east, and the point is to its left (the third leg alone would say right).
+    zig = Polyline([(0.0, 0.0), (2.0, 0.0), (2.0, 2.0), (4.0, 2.0)])
+    p = zig.project(3.0, 2.5, near_s_m=3.0, window_m=0.5)
+    assert (p.segment, p.s_m, p.distance_m) == (1, 4.0, pytest.approx(-math.sqrt(1.25)))
+
+
+def test_inside_a_leg_the_side_is_the_legs_own_even_on_a_reversal() -> None:
+    # Out 2 m north and back: on the way back (heading south) 0.5 m along it, 0.3 m east of it is
+    # to the left. (The mean of the two legs' directions at the turn-back is nothing.)
+    back = Polyline([(0.0, 0.0), (2.0, 0.0), (0.0, 0.0)])
+    p = back.project(1.5, 0.3, near_s_m=2.5, window_m=0.2)
+    assert (p.segment, p.s_m, p.distance_m) == (1, pytest.approx(2.5), pytest.approx(-0.3))
+
+
+def test_a_turn_of_ten_and_a_half_degrees_is_a_corner_by_default() -> None:
+    h = math.radians(10.5)
+    path = Polyline([(0.0, 0.0), (1.0, 0.0), (1.0 + math.cos(h), math.sin(h))])
+    assert [c.turn_rad for c in path.corners()] == [pytest.approx(h)]
+    h = math.radians(9.5)
+    assert Polyline([(0.0, 0.0), (1.0, 0.0), (1.0 + math.cos(h), math.sin(h))]).corners() == []
+
+
 def test_a_window_follows_a_crossing_path_in_order() -> None:
     path = Polyline(CROSSING)
     # (2, 0.1): 0.1 m right of the first leg at s = 2, but on the last leg (s = 9.9) itself.

@@ -7,6 +7,7 @@ commanded speed.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -48,7 +49,6 @@ def test_every_path_metric_of_a_hand_built_run() -> None:
     assert m["corner_overshoot_m"] == pytest.approx(0.2, abs=1e-15)
     assert m["corner_sign_changes_max"] == 2
     assert m["steps"] == 10
-    assert m["lateral_to_desired_rms_m"] == m["rms_cross_track_m"] == 0.0
 
 
 def test_the_accumulator_matches_the_batch_at_every_step() -> None:
@@ -155,3 +155,13 @@ def test_jerk_needs_two_accelerations_and_skips_zero_dt_steps() -> None:
     # A constant speed after a first step from rest (4.0, then 0.0): the jump counts once, 40.
     assert tracking_metrics([make_step(0.1 * k, 0.1, 0.4) for k in range(4)])["peak_jerk_mps3"] == (
         pytest.approx(40.0))
+
+
+def test_the_lateral_rms_to_the_desired_point_is_apart_from_the_path_figures() -> None:
+    # e_L 0.3 and -0.4 to the desired point, path cross-track 0.1 and 0.1: sqrt(0.125) and 0.1.
+    steps = [dataclasses.replace(make_step(0.0, 0.0, path_m=0.1), e_L_m=0.3),
+             dataclasses.replace(make_step(0.1, 0.1, path_m=-0.1), e_L_m=-0.4)]
+    m = tracking_metrics(steps)
+    assert m["lateral_to_desired_rms_m"] == pytest.approx(math.sqrt(0.125))
+    assert m["rms_cross_track_m"] == pytest.approx(math.sqrt(0.125))
+    assert m["path_cross_track_rms_m"] == pytest.approx(0.1)
