@@ -47,6 +47,11 @@ def test_pure_pursuit_curvature_is_two_y_over_l_squared() -> None:
     assert pure_pursuit_curvature(0.0, 0.0) == 0.0
     # A lookahead point within ~3e-5 m of the robot: no curvature (not 2 y / L^2 = 1e5).
     assert pure_pursuit_curvature(1e-5, 1e-5) == 0.0
+    # Exactly on the threshold (x^2 + y^2 is 1e-9 in doubles): still none.
+    x, y = 1.8598112564979348e-05, 2.5575578371179747e-05
+    assert x * x + y * y == 1e-9
+    assert pure_pursuit_curvature(x, y) == 0.0
+    assert pure_pursuit_curvature(x, 1.0001 * y) == pytest.approx(2.0 * 1.0001 * y / (x * x + (1.0001 * y) ** 2))
 
 
 def test_curvature_constraint_scales_below_the_minimum_radius() -> None:
@@ -55,12 +60,18 @@ def test_curvature_constraint_scales_below_the_minimum_radius() -> None:
     assert curvature_constraint_mps(0.5, 1.0, 0.9) == 0.5
     assert curvature_constraint_mps(0.5, 0.0, 0.9) == 0.5
     assert curvature_constraint_mps(0.8, 4.0, 1.0) == pytest.approx(0.2)
+    # On the minimum radius itself the speed is not scaled: exactly v (0.1 * 0.7 / 0.7 would
+    # round to 0.09999999999999999).
+    assert abs(1.0 / (1.0 / 0.7)) == 0.7
+    assert curvature_constraint_mps(0.1, 1.0 / 0.7, 0.7) == 0.1
 
 
 def test_approach_velocity_scales_with_the_distance_left_down_to_its_minimum() -> None:
     assert approach_velocity_constraint_mps(0.5, 0.3, 0.6, 0.05) == pytest.approx(0.25)
     assert approach_velocity_constraint_mps(0.5, 0.03, 0.6, 0.05) == 0.05
     assert approach_velocity_constraint_mps(0.5, 1.0, 0.6, 0.05) == 0.5
+    # At the approach distance itself: not scaled, exactly v (not 0.1 * 0.7 / 0.7).
+    assert approach_velocity_constraint_mps(0.1, 0.7, 0.7, 0.05) == 0.1
     # Never above the speed it is given, even when that is below the minimum.
     assert approach_velocity_constraint_mps(0.02, 0.3, 0.6, 0.05) == 0.02
 
@@ -71,11 +82,15 @@ def test_lookahead_point_is_the_first_path_point_that_far_or_the_goal() -> None:
     # 0.2 m beside the path: the first point 0.6 m away is at s >= sqrt(0.32) = 0.566, on a 2 cm grid 0.58.
     px, py = lookahead_point(NORTH_10, 0.0, 0.0, 0.2, 0.6)
     assert (px, py) == (pytest.approx(0.58, abs=1e-9), 0.0)
+    # A point exactly the lookahead away is the one.
+    assert lookahead_point(NORTH_10, 1.0, 0.0, 0.0, 1.0) == (1.0, 0.0)
     # Searched from the robot's closest point on, not from the start.
     px, _ = lookahead_point(NORTH_10, 5.0, 5.0, 0.0, 0.99)
     assert px == pytest.approx(6.0, abs=1e-9)
     # Around a corner: from (2, 0), 1 m along the second leg.
     assert lookahead_point(ELL, 2.0, 2.0, 0.0, 0.99) == (pytest.approx(2.0), pytest.approx(1.0, abs=1e-9))
+    # From (2, 0.5) on the second leg: 0.985 m on is y >= 1.485, on the grid 1.50.
+    assert lookahead_point(ELL, 2.0, 2.0, 0.5, 0.985) == (pytest.approx(2.0), pytest.approx(1.5, abs=1e-9))
     # None that far: the goal.
     assert lookahead_point(ELL, 0.0, 0.0, 0.0, 10.0) == (2.0, 2.0)
     assert lookahead_point(ELL, 4.0, 2.0, 2.0, 0.5) == (2.0, 2.0)
