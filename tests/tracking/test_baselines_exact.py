@@ -297,3 +297,32 @@ def test_stanley_past_the_goal_counts_only_on_the_last_leg() -> None:
 def test_stanley_needs_its_path() -> None:
     with pytest.raises(AssertionError, match="bind"):
         Stanley(StanleyParams()).follow(Pose2D(0.0, 0.0, 0.0), Twist2D(0.0, 0.0), 0.1)
+
+
+def test_rpp_goal_checks_at_their_edges() -> None:
+    east = Polyline([(0.0, 0.0), (0.0, 1.0)])
+    # 4 cm short of a goal at (0, 1): the distance to the goal is 0.04 (y counts), stopped.
+    out = rpp(path=east).follow(Pose2D(0.0, 0.96, math.pi / 2.0), Twist2D(0.1, 0.0), 0.1)
+    assert (out.v_c, out.w_c) == (0.0, 0.0)
+    # Exactly the goal tolerance away is not within it (0.25 m, exact in binary).
+    out = rpp(RppParams(goal_tolerance_m=0.25), path=NORTH_1).follow(Pose2D(0.75, 0.0, 0.0), Twist2D(0.1, 0.0), 0.1)
+    assert out.v_c == pytest.approx(0.6 * 0.25 / 0.6)
+    # Within the tolerance but exactly max_lookahead of path left: not yet the goal.
+    params = RppParams(goal_tolerance_m=0.5, max_lookahead_m=0.25)
+    out = rpp(params, path=NORTH_1).follow(Pose2D(0.75, 0.0, 0.0), Twist2D(0.1, 0.0), 0.1)
+    assert out.v_c == pytest.approx(0.25)
+    # Exactly 1 mm of path left (no goal tolerance): the end, stopped.
+    tiny = Polyline([(0.0, 0.0), (0.002, 0.0)])
+    out = rpp(RppParams(goal_tolerance_m=0.0), path=tiny).follow(Pose2D(0.001, 0.0, 0.0), Twist2D(0.1, 0.0), 0.1)
+    assert (out.v_c, out.w_c) == (0.0, 0.0)
+
+
+def test_rpp_rotates_only_beyond_the_angle_not_at_it() -> None:
+    # 0.1 m right of the path with a lookahead of hypot(0.1, 0.1): the point (0.1, 0) is at
+    # exactly 45 degrees to the left: followed (curvature 2 * -0.1 / 0.02 = -10), not rotated to.
+    lookahead = math.hypot(0.1, 0.1)
+    params = RppParams(min_lookahead_m=lookahead, max_lookahead_m=lookahead,
+                       rotate_to_heading_min_angle_rad=math.pi / 4, regulated_min_speed_mps=0.0)
+    out = rpp(params).follow(Pose2D(0.0, 0.1, 0.0), Twist2D(0.0, 0.0), 0.1)
+    assert out.v_c == pytest.approx(0.6 * 0.1 / 0.9)
+    assert out.w_c == pytest.approx(-0.6 / 0.9)
