@@ -326,3 +326,30 @@ def test_rpp_rotates_only_beyond_the_angle_not_at_it() -> None:
     out = rpp(params).follow(Pose2D(0.0, 0.1, 0.0), Twist2D(0.0, 0.0), 0.1)
     assert out.v_c == pytest.approx(0.6 * 0.1 / 0.9)
     assert out.w_c == pytest.approx(-0.6 / 0.9)
+
+
+EAST_10 = Polyline([(0.0, 0.0), (0.0, 10.0)])
+
+
+def test_stanley_front_point_on_an_eastward_path() -> None:
+    # 0.2 m north of an eastward path, heading 0.3 rad north of east: the front point is at
+    # x = 0.2 + 0.5 cos(theta), to the left of the path (negative), so e_fa = +x; theta_e = 0.3.
+    theta = math.pi / 2.0 - 0.3
+    front_x = 0.2 + 0.5 * math.cos(theta)
+    out = stanley(path=EAST_10).follow(Pose2D(0.2, 1.0, theta), Twist2D(0.4, 0.0), 0.1)
+    delta = 0.3 + math.atan2(0.5 * front_x, 0.6)
+    assert out.v_c == pytest.approx(0.6)
+    assert out.w_c == pytest.approx(0.6 * math.tan(delta) / 0.5, rel=1e-9)
+
+
+def test_stanley_goal_and_past_the_end_on_an_eastward_path() -> None:
+    # 3 cm short of (0, 10): stopped (the distance to the goal counts y).
+    out = stanley(path=EAST_10).follow(Pose2D(0.0, 9.97, math.pi / 2.0), Twist2D(0.1, 0.0), 0.1)
+    assert (out.v_c, out.w_c) == (0.0, 0.0)
+    # 0.1 m past the end, 0.3 m off to the side: past it along the last leg, stopped.
+    out = stanley(path=EAST_10).follow(Pose2D(0.3, 10.1, math.pi / 2.0), Twist2D(0.1, 0.0), 0.1)
+    assert (out.v_c, out.w_c) == (0.0, 0.0)
+    # 1 m short and 0.3 m off to the side: not past it, going at the cruise speed (the goal
+    # 1.04 m away, 0.5 + 0.5 m left from the front point: beyond the approach distance).
+    out = stanley(path=EAST_10).follow(Pose2D(0.3, 9.0, math.pi / 2.0), Twist2D(0.4, 0.0), 0.1)
+    assert out.v_c == pytest.approx(0.6)
