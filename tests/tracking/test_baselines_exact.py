@@ -353,3 +353,16 @@ def test_stanley_goal_and_past_the_end_on_an_eastward_path() -> None:
     # 1.04 m away, 0.5 + 0.5 m left from the front point: beyond the approach distance).
     out = stanley(path=EAST_10).follow(Pose2D(0.3, 9.0, math.pi / 2.0), Twist2D(0.4, 0.0), 0.1)
     assert out.v_c == pytest.approx(0.6)
+
+
+def test_stanley_goal_check_edges() -> None:
+    # Exactly the tolerance from the goal (0.25 m, exact in binary): not within it; going at the
+    # approach speed for 0.25 m (the front point's 0.5 m left is more).
+    out = stanley(StanleyParams(goal_tolerance_m=0.25), path=NORTH_1).follow(
+        Pose2D(0.75, 0.0, 0.0), Twist2D(0.4, 0.0), 0.1)
+    assert out.v_c == pytest.approx(0.25)
+    # Within a loose tolerance but exactly two wheelbases left from the front point (0.5 + 0.5):
+    # not the goal yet.
+    out = stanley(StanleyParams(goal_tolerance_m=2.0), path=NORTH_1).follow(
+        Pose2D(0.0, 0.0, 0.0), Twist2D(0.4, 0.0), 0.1)
+    assert out.v_c == pytest.approx(0.6)
