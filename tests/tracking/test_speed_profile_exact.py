@@ -328,3 +328,36 @@ def test_planned_speed_slows_for_a_slow_piece_and_accelerates_after_it() -> None
     assert speed(12.0) == pytest.approx(0.3)
     assert speed(18.0) == 1.0
     assert speed(21.5) == pytest.approx(-0.05 + math.sqrt(0.0025 + 0.5))
+
+
+def test_defaults_of_the_profile_limits() -> None:
+    p = ProfileLimits(1.0, 1.0, 1.0, 0.5, 1.0, 1.0)
+    assert (p.actuator_lag_s, p.corner_tolerance_m, p.speed_smoothing_s) == (0.0, 0.05, 0.2)
+
+
+def test_from_rover_scales_each_limit_by_the_margin() -> None:
+    rover = RoverLimits(max_speed_mps=1.5, max_turn_rate_radps=3.0, max_wheel_speed_radps=20.0, max_accel_mps2=2.0,
+                        max_ang_accel_radps2=5.0, wheel_radius_m=0.05, track_width_m=0.3)
+    p = ProfileLimits.from_rover(rover, v0_mps=1.0, actuator_lag_s=0.0, corner_tolerance_m=0.05, margin=0.5)
+    assert (p.max_turn_rate_radps, p.max_wheel_rim_mps, p.max_accel_mps2, p.max_ang_accel_radps2) == (
+        pytest.approx(1.5), pytest.approx(0.5), pytest.approx(1.0), pytest.approx(2.5))
+
+
+def test_pieces_away_from_the_origin_and_off_the_axes() -> None:
+    # A straight from (1, 1) heading north-east: 1.5 m along it and 0.3 m to the side is 1.5 on.
+    c, s = math.cos(math.pi / 4.0), math.sin(math.pi / 4.0)
+    diagonal = Piece(0.0, 3.0, 1.0, 1.0, math.pi / 4.0, 0.0)
+    assert diagonal.closest_along_m(1.0 + 1.5 * c - 0.3 * s, 1.0 + 1.5 * s + 0.3 * c) == pytest.approx(1.5)
+    assert diagonal.pose_at(2.0) == (pytest.approx(1.0 + 2.0 * c), pytest.approx(1.0 + 2.0 * s), math.pi / 4.0)
+    # A right arc of radius 2 from (1, 2) heading east: centre (-1, 2); a quarter turn ends at
+    # (-1, 4) heading south (pi).
+    right = Piece(0.0, 4.0, 1.0, 2.0, math.pi / 2.0, 0.5)
+    assert right.pose_at(math.pi) == (pytest.approx(-1.0), pytest.approx(4.0), pytest.approx(math.pi))
+    assert right.pose_at(0.0) == (pytest.approx(1.0), pytest.approx(2.0), math.pi / 2.0)
+    assert right.closest_along_m(-1.0, 5.0) == pytest.approx(math.pi)
+    assert right.closest_along_m(-1.0 + 3.0 * math.sin(1.0), 2.0 + 3.0 * math.cos(1.0)) == pytest.approx(
+        2.0 * (math.pi / 2.0 - 1.0))
+    # A left arc from there: centre (3, 2); a quarter turn ends at (3, 4) heading north (0).
+    left = Piece(0.0, 4.0, 1.0, 2.0, math.pi / 2.0, -0.5)
+    assert left.pose_at(math.pi) == (pytest.approx(3.0), pytest.approx(4.0), pytest.approx(0.0, abs=1e-12))
+    assert left.closest_along_m(3.0, 5.0) == pytest.approx(math.pi)
