@@ -29,6 +29,7 @@ from service.tracking.speed_profile import (
     transition_length_m,
     turn_speed_limit_mps,
 )
+from service.tracking.types import wrap_angle_rad
 
 #: Speed 1, turn rate 5, rim 1.2 on a 0.4 m track, 0.5 m/s^2, 2 rad/s^2, a 0.1 s lag.
 LIMITS = ProfileLimits(max_speed_mps=1.0, max_turn_rate_radps=5.0, max_wheel_rim_mps=1.2, track_width_m=0.4,
@@ -361,3 +362,17 @@ def test_pieces_away_from_the_origin_and_off_the_axes() -> None:
     left = Piece(0.0, 4.0, 1.0, 2.0, math.pi / 2.0, -0.5)
     assert left.pose_at(math.pi) == (pytest.approx(3.0), pytest.approx(4.0), pytest.approx(0.0, abs=1e-12))
     assert left.closest_along_m(3.0, 5.0) == pytest.approx(math.pi)
+
+
+def test_an_arcs_closest_point_round_the_far_side() -> None:
+    # A right arc of radius 2 and 8 m (4 rad) from the origin heading north: the point at heading
+    # -2.5 rad on its circle is on the arc itself, 2 pi - 2.5 rad round: 4 pi - 5 m along.
+    arc = Piece(0.0, 8.0, 0.0, 0.0, 0.0, 0.5)
+    on_arc = (2.0 * math.sin(-2.5), 2.0 - 2.0 * math.cos(-2.5))
+    assert arc.closest_along_m(*on_arc) == pytest.approx(4.0 * math.pi - 5.0)
+    assert arc.pose_at(4.0 * math.pi - 5.0)[:2] == pytest.approx(on_arc)
+    # Exactly half the arc's length behind the start (radius 1, the point at phi = -3 pi / 4 from
+    # the centre): still taken as behind, clamped to the start.
+    behind_rad = wrap_angle_rad(math.atan2(-1.0, -1.0) + math.pi / 2.0)
+    unit = Piece(0.0, -2.0 * behind_rad, 0.0, 0.0, 0.0, 1.0)
+    assert unit.closest_along_m(-1.0, 0.0) == 0.0
