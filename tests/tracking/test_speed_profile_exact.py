@@ -245,17 +245,21 @@ def test_a_straight_piece_and_an_arc_piece() -> None:
 
 
 def test_a_corner_piece_interpolates_its_samples() -> None:
-    piece = CornerPiece(10.0, 2.0, (0.0, 1.0, 2.0), (0.0, 0.0, 1.0), (0.0, 0.5, 1.0), (0.0, 1.0, 0.0), 1.0, 1.0)
+    piece = CornerPiece(10.0, 2.0, (0.0, 1.0, 2.0), (0.0, 0.0, 1.0), (0.0, 0.5, 1.0), (0.0, 2.0, 0.0), 1.0, 2.0)
     assert piece.s_end_m == 12.0
     assert piece.pose_at(0.5) == (0.5, 0.0, 0.25)
     assert piece.pose_at(1.5) == (1.5, 0.5, 0.75)
     assert piece.pose_at(2.0) == (2.0, 1.0, 1.0)
     assert piece.pose_at(-1.0) == (0.0, 0.0, 0.0)
     assert piece.pose_at(5.0) == (2.0, 1.0, 1.0)
-    assert (piece.kappa_at(0.5), piece.kappa_at(1.0), piece.kappa_at(1.5)) == (0.5, 1.0, 0.5)
+    assert (piece.kappa_at(0.5), piece.kappa_at(1.0), piece.kappa_at(1.5), piece.kappa_at(1.75)) == (1.0, 2.0, 1.0, 0.5)
     assert piece.closest_along_m(1.9, 0.8) == 2.0
     assert piece.closest_along_m(0.9, 0.1) == 1.0
     assert piece.closest_along_m(-5.0, 0.0) == 0.0
+    # Samples of unequal counts are refused, not silently cut short.
+    broken = CornerPiece(0.0, 2.0, (0.0, 1.0, 2.0), (0.0, 0.0), (0.0, 0.5, 1.0), (0.0, 2.0, 0.0), 1.0, 2.0)
+    with pytest.raises(ValueError, match="zip"):
+        broken.closest_along_m(0.0, 0.0)
 
 
 def test_smoothed_pieces_of_an_ell() -> None:
