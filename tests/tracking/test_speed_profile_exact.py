@@ -380,3 +380,12 @@ def test_an_arcs_closest_point_round_the_far_side() -> None:
     behind_rad = wrap_angle_rad(math.atan2(-1.0, -1.0) + math.pi / 2.0)
     unit = Piece(0.0, -2.0 * behind_rad, 0.0, 0.0, 0.0, 1.0)
     assert unit.closest_along_m(-1.0, 0.0) == 0.0
+
+
+def test_a_corner_pieces_closest_sample_counts_both_coordinates() -> None:
+    piece = CornerPiece(0.0, 1.0, (0.0, 0.5, 1.0), (0.0, 0.0, 0.5), (0.0, 0.0, 1.0), (0.0, 1.0, 0.0), 0.5, 1.0)
+    # (1, -0.4): squared distances 1.16, 0.41, 0.81: the middle sample, 0.5 m along.
+    assert piece.closest_along_m(1.0, -0.4) == 0.5
+    # Halfway between the first two samples: the first is kept.
+    assert piece.closest_along_m(0.25, 0.0) == 0.0
+    assert piece.closest_along_m(1.1, 0.6) == 1.0
