@@ -146,6 +146,8 @@ def test_corner_curvature_ramps_holds_and_ramps_down() -> None:
     assert corner_curvature(0.0, 2.0, 0.0, 0.5) == 2.0
     assert corner_curvature(0.5, 2.0, 0.0, 0.5) == 2.0
     assert corner_curvature(0.6, 2.0, 0.0, 0.5) == 0.0
+    # Before the start with no ramps: the peak, not a division by the zero ramp.
+    assert corner_curvature(-0.1, 2.0, 0.0, 0.5) == 2.0
 
 
 def test_transition_length_is_v_squared_kappa_over_alpha() -> None:
