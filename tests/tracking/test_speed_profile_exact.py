@@ -391,3 +391,17 @@ def test_a_corner_pieces_closest_sample_counts_both_coordinates() -> None:
     # Halfway between the first two samples: the first is kept.
     assert piece.closest_along_m(0.25, 0.0) == 0.0
     assert piece.closest_along_m(1.1, 0.6) == 1.0
+
+
+def test_a_long_room_still_gives_the_gentlest_corner_and_no_room_the_sharpest() -> None:
+    # 100 m of room: the tolerance binds, as with 5 m (the search starts gentle enough).
+    kappa_far, _, _, xs, ys, *_ = corner_piece(math.pi / 2.0, 100.0, LIMITS)
+    assert corner_fit(math.pi / 2.0, xs, ys)[1] == pytest.approx(0.05, abs=2e-3)
+    assert kappa_far == pytest.approx(corner_piece(math.pi / 2.0, 5.0, LIMITS)[0], rel=1e-6)
+    # A tenth of a millimetre of room: no curve fits; the sharpest searched, kappa = 1000 1/m.
+    assert corner_piece(math.pi / 2.0, 1e-4, LIMITS)[0] == pytest.approx(1000.0)
+
+
+def test_corner_fit_refuses_unequal_samples() -> None:
+    with pytest.raises(ValueError, match="zip"):
+        corner_fit(math.pi / 2.0, [0.0, 0.5, 0.5], [0.0, 0.5])
