@@ -405,3 +405,48 @@ def test_a_long_room_still_gives_the_gentlest_corner_and_no_room_the_sharpest() 
 def test_corner_fit_refuses_unequal_samples() -> None:
     with pytest.raises(ValueError, match="zip"):
         corner_fit(math.pi / 2.0, [0.0, 0.5, 0.5], [0.0, 0.5])
+
+
+def test_a_sixty_degree_arc_fits_at_r_tan_30() -> None:
+    # Radius 0.5: it starts R tan(30 deg) before the vertex and passes R (1 / cos(30 deg) - 1) from it.
+    xs, ys, *_ = integrate_corner(math.pi / 3.0, 2.0, 0.0, 400)
+    tangent_m, deviation = corner_fit(math.pi / 3.0, xs, ys)
+    assert tangent_m == pytest.approx(0.5 * math.tan(math.pi / 6.0), abs=1e-5)
+    assert deviation == pytest.approx(0.5 * (1.0 / math.cos(math.pi / 6.0) - 1.0), abs=1e-5)
+
+
+def test_the_corner_curve_is_sampled_every_5_mm_between_200_and_5000_samples() -> None:
+    kappa, *_, xs, _, _, _, ds = corner_piece(math.pi / 2.0, 50.0, limits(corner_tolerance_m=2.0))
+    samples = int(math.pi / 2.0 / kappa / 0.005) + 1
+    assert 200 < samples < 5000
+    assert len(xs) == samples + 1
+    assert ds < 0.0051
+    kappa, *_, xs, _, _, _, _ = corner_piece(math.pi / 2.0, 500.0, limits(corner_tolerance_m=20.0))
+    assert int(math.pi / 2.0 / kappa / 0.005) + 1 > 5000
+    assert len(xs) == 5001
+    # A sharp corner: 200 samples however short.
+    assert len(corner_piece(math.pi / 2.0, 5.0, limits(corner_tolerance_m=0.01))[3]) == 201
+
+
+def test_smoothed_pieces_turn_by_the_heading_change_from_any_heading() -> None:
+    # East 4 then north 4: a left turn of 90 degrees (negative), whatever the first heading.
+    pieces = smoothed_pieces(Polyline([(0.0, 0.0), (0.0, 4.0), (4.0, 4.0)]), LIMITS)
+    corner = pieces[1]
+    assert isinstance(corner, CornerPiece) and corner.kappa_radpm < 0.0
+    assert corner.thetas[-1] == pytest.approx(0.0, abs=1e-4)
+    # A half-radian turn is a corner too.
+    h = 0.5
+    pieces = smoothed_pieces(Polyline([(0.0, 0.0), (4.0, 0.0), (4.0 + 4.0 * math.cos(h), 4.0 * math.sin(h))]), LIMITS)
+    assert [type(p) for p in pieces] == [Piece, CornerPiece, Piece]
+
+
+def test_the_first_and_last_legs_give_their_corner_all_their_length() -> None:
+    loose = limits(corner_tolerance_m=1.0)
+    # A 1 m first leg and a 10 m last one: the room is the whole first leg (times 0.999).
+    pieces = smoothed_pieces(Polyline([(0.0, 0.0), (1.0, 0.0), (1.0, 10.0)]), loose)
+    tangent_m = 1.0 - pieces[0].length_m
+    assert tangent_m == pytest.approx(0.999, abs=1e-2)
+    # And the mirror: a 10 m first leg, a 1 m last one.
+    pieces = smoothed_pieces(Polyline([(0.0, 0.0), (10.0, 0.0), (10.0, 1.0)]), loose)
+    tangent_m = 10.0 - pieces[0].length_m
+    assert tangent_m == pytest.approx(0.999, abs=1e-2)
