@@ -5,6 +5,7 @@ planned speed along a path of pieces.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
@@ -450,3 +451,33 @@ def test_the_first_and_last_legs_give_their_corner_all_their_length() -> None:
     pieces = smoothed_pieces(Polyline([(0.0, 0.0), (10.0, 0.0), (10.0, 1.0)]), loose)
     tangent_m = 10.0 - pieces[0].length_m
     assert tangent_m == pytest.approx(0.999, abs=1e-2)
+
+
+def assert_contiguous(pieces: list[Piece | CornerPiece]) -> None:
+    for before, after in itertools.pairwise(pieces):
+        assert after.s_start_m == pytest.approx(before.s_end_m, abs=1e-12)
+        end = before.pose_at(before.length_m)
+        start = after.pose_at(0.0)
+        assert start[:2] == pytest.approx(end[:2], abs=2e-3)
+        assert wrap_angle_rad(start[2] - end[2]) == pytest.approx(0.0, abs=2e-3)
+
+
+def test_pieces_are_contiguous_through_unequal_corners() -> None:
+    # A 90 degree right turn, then a 30 degree left one: different tangent lengths each side.
+    h = math.radians(60.0)
+    path = Polyline([(0.0, 0.0), (4.0, 0.0), (4.0, 4.0), (4.0 + 4.0 * math.cos(h), 4.0 + 4.0 * math.sin(h))])
+    pieces = smoothed_pieces(path, LIMITS)
+    assert [type(p) for p in pieces] == [Piece, CornerPiece, Piece, CornerPiece, Piece]
+    assert_contiguous(pieces)
+    assert pieces[-1].pose_at(pieces[-1].length_m)[:2] == pytest.approx(path.points[-1])
+
+
+def test_an_inner_leg_used_up_by_its_corners_leaves_a_sliver() -> None:
+    path = Polyline([(0.0, 0.0), (4.0, 0.0), (4.0, 1.0), (0.0, 1.0)])
+    pieces = smoothed_pieces(path, limits(corner_tolerance_m=0.5))
+    assert_contiguous(pieces)
+    straights = [p for p in pieces if isinstance(p, Piece)]
+    assert len(straights) in (2, 3)
+    if len(straights) == 3:
+        assert straights[1].length_m < 0.01
+    assert pieces[-1].pose_at(pieces[-1].length_m)[:2] == pytest.approx((0.0, 1.0))
