@@ -481,3 +481,13 @@ def test_an_inner_leg_used_up_by_its_corners_leaves_a_sliver() -> None:
     if len(straights) == 3:
         assert straights[1].length_m < 0.01
     assert pieces[-1].pose_at(pieces[-1].length_m)[:2] == pytest.approx((0.0, 1.0))
+
+
+def test_at_a_slow_pieces_end_the_next_piece_rules_without_an_acceleration_limit() -> None:
+    pieces = [Piece(0.0, 2.0, 0.0, 0.0, 0.0, 0.0), Piece(2.0, 10.0, 2.0, 0.0, 0.0, 0.0)]
+    free = limits(max_accel_mps2=INF, actuator_lag_s=0.0)
+    # Leaving the slow piece at its end an unlimited acceleration allows anything: the next cap.
+    assert planned_speed_mps(2.0, pieces, [0.3, 1.0], 12.0, free) == 1.0
+    assert planned_speed_mps(1.999, pieces, [0.3, 1.0], 12.0, free) == 0.3
+    with pytest.raises(ValueError, match="zip"):
+        planned_speed_mps(1.0, pieces, [0.3], 12.0, free)
