@@ -392,6 +392,8 @@ def test_a_corner_pieces_closest_sample_counts_both_coordinates() -> None:
     # Halfway between the first two samples: the first is kept.
     assert piece.closest_along_m(0.25, 0.0) == 0.0
     assert piece.closest_along_m(1.1, 0.6) == 1.0
+    # (1, 0.9), above every sample: squared distances 1.81, 1.06, 0.16: the last.
+    assert piece.closest_along_m(1.0, 0.9) == 1.0
 
 
 def test_a_long_room_still_gives_the_gentlest_corner_and_no_room_the_sharpest() -> None:
