@@ -213,3 +213,49 @@ def test_an_endless_or_a_standing_trajectory_has_no_path() -> None:
     assert reference_path(endless) is None
     standing = Trajectory(Line(1.0, 1.0, 0.0, 0.0), TimeWarp(tau_s=0.0, tau2_s=0.0, duration_s=3.0))
     assert reference_path(standing) is None
+
+
+def test_the_stop_ramp_is_off_the_braking_curve_replaces_it() -> None:
+    assert PlannedWaypointPath(STRAIGHT, 1.0, 0.0, LIMITS).tau2_m == 0.0
+
+
+def closest_s_by_brute_force(path: PlannedWaypointPath, x: float, y: float) -> float:
+    """The arc length of the closest of 4001 points along the whole smoothed path."""
+    n = 4000
+    best_s, best_sq = 0.0, math.inf
+    walker = PlannedWaypointPath(ELL, 1.0, 0.0, LIMITS)
+    for i in range(n + 1):
+        s = path.smooth_length_m * i / n
+        pose, _ = walker.smooth_pose_at(s)
+        d_sq = (pose.x_m - x) ** 2 + (pose.y_m - y) ** 2
+        if d_sq < best_sq:
+            best_s, best_sq = s, d_sq
+    return best_s
+
+
+@pytest.mark.parametrize("rover", [(3.5, 0.3), (3.9, 0.5), (4.3, -0.2), (2.0, -0.5), (4.5, 2.0), (3.95, 0.05)])
+def test_the_rovers_closest_point_is_the_nearest_of_all_pieces(rover: tuple[float, float]) -> None:
+    path = PlannedWaypointPath(ELL, 1.0, 0.0, LIMITS)
+    path.s_d_m = path.smooth_length_m  # the whole path in the search
+    path._project_robot_smooth(Pose2D(rover[0], rover[1], 0.0))
+    assert path.s_robot_m == pytest.approx(closest_s_by_brute_force(path, *rover), abs=3e-3)
+
+
+def test_the_end_snaps_when_the_desired_point_is_within_a_centimetre() -> None:
+    path = PlannedWaypointPath(STRAIGHT, 1.0, 0.0, LIMITS, free_lead_m=20.0, max_lead_m=30.0)
+    path.sample(0.0, Pose2D(9.0, 0.0, 0.0))
+    path.s_d_m = 9.995
+    desired = path.sample(0.0, Pose2D(9.0, 0.0, 0.0))  # no time: the point stays, then snaps
+    assert (desired.pose.x_m, desired.finished) == (10.0, True)
+
+
+def test_the_target_speed_is_taken_ahead_by_the_smoothing_time() -> None:
+    # At s = 8.8 and 1 m/s, 0.1 s on: the point is at 8.9, the target taken 0.2 s ahead at 9.1,
+    # where the braking curve allows -0.05 + sqrt(0.0025 + 0.9) (0.9 m to the end).
+    path = PlannedWaypointPath(STRAIGHT, 1.0, 0.0, LIMITS, free_lead_m=20.0, max_lead_m=30.0)
+    path.sample(0.0, Pose2D(8.8, 0.0, 0.0))
+    path.s_d_m, path._v_r = 8.8, 1.0
+    desired = path.sample(0.1, Pose2D(8.8, 0.0, 0.0))
+    target = -0.05 + math.sqrt(0.0025 + 0.9)
+    assert desired.pose.x_m == pytest.approx(8.9)
+    assert desired.v_d == pytest.approx(1.0 + (target - 1.0) * GROW)
