@@ -206,6 +206,10 @@ def test_the_path_of_a_trajectory_is_its_curve_sampled_to_its_end() -> None:
     coarse = reference_path(reference, spacing_m=0.5)
     assert coarse is not None and len(coarse.lengths_m) == 4
     assert coarse.points[1] == pytest.approx((0.5, 1.0))
+    # No spacing: every one of the 2001 samples, the second and the second-last included.
+    every = reference_path(reference, spacing_m=0.0)
+    assert every is not None and len(every.points) == 2001
+    assert every.points[1] == pytest.approx((0.001, 1.0)) and every.points[-2] == pytest.approx((1.999, 1.0))
 
 
 def test_an_endless_or_a_standing_trajectory_has_no_path() -> None:
