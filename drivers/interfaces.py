@@ -110,13 +110,28 @@ class Link(abc.ABC):
 
 
 class PoseSource(abc.ABC):
-    """Gives the newest measured pose of the rover."""
+    """Gives the newest measured pose of the rover, and says when there is a new one."""
 
     name: str = "pose"
+    _sample_listeners: tuple[Callable[[], None], ...] = ()
 
     @abc.abstractmethod
     def latest(self) -> PoseSample | None:
         """The newest pose, with the monotonic time it was measured; None before the first."""
+
+    def on_new_sample(self, listener: Callable[[], None]) -> None:
+        """Have ``listener()`` called, on the event loop, each time :meth:`latest` gives a new sample
+        (the control loop then reacts to it rather than waiting for its next tick). It must not block."""
+        self._sample_listeners = (*self._sample_listeners, listener)
+
+    def _announce_sample(self) -> None:
+        """For implementations: call right after :meth:`latest` changed."""
+        for listener in self._sample_listeners:
+            listener()
+
+    def describe(self) -> str:
+        """What this pose comes from (link, channel, ids), for start-up errors."""
+        return self.name
 
     def fault(self) -> Fault | None:
         """A reason the pose cannot be trusted (beyond staleness, which the
@@ -149,6 +164,10 @@ class Actuator(abc.ABC):
     async def disarm(self) -> None:
         """Stop obeying: zero velocity, then axes idle (or the autopilot to HOLD
         when configured). Never raises; best effort on a broken link."""
+
+    def describe(self) -> str:
+        """What this actuator drives (link, channel, ids, what was heard), for start-up errors."""
+        return self.name
 
     def feedback(self) -> WheelFeedback | None:
         """The newest measured wheel speeds, when the device reports them."""

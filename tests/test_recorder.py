@@ -92,6 +92,9 @@ def test_every_channel_round_trips_and_validates_against_its_schema(tmp_path: Pa
                                                "w_radps": 0.5, "left_radps": 11.25, "right_radps": 8.75})
             recorder.write_state(1000.0, "idle", "tracking", "start requested")
             recorder.write_failsafe(1000.4, "pose stale for 0.3 s", "stopping")
+            planned = [(0.0, 0.0), (2.0, 0.0), (2.0, 3.0)]
+            planned_ns = time.time_ns()
+            recorder.write("/path/planned", channels.planned_path_message(planned, planned_ns), planned_ns)
             recorder.tap("/can/rx", {"t_monotonic_s": 1000.1, "arbitration_id": 0x29, "dlc": 8,
                                      "data_hex": "0011223344556677", "is_error_frame": False,
                                      "is_remote_frame": False, "node_id": 1, "name": "Get_Encoder_Estimates",
@@ -134,6 +137,11 @@ def test_every_channel_round_trips_and_validates_against_its_schema(tmp_path: Pa
     q = poses[5]["pose"]["orientation"]
     assert poses[5]["frame_id"] == "local_ned"
     assert math.isclose(2.0 * math.atan2(q["z"], q["w"]), steps[5].pose.theta_rad)
+    [path_message] = by_topic(messages, "/path/planned")
+    assert path_message["frame_id"] == "local_ned"
+    assert channels.planned_path_from_message(path_message) == planned
+    q = path_message["poses"][1]["orientation"]  # facing the next waypoint: east, +pi/2 from north
+    assert math.isclose(2.0 * math.atan2(q["z"], q["w"]), math.pi / 2)
     transforms = by_topic(messages, "/tf")
     assert sum(1 for tf in transforms if tf["child_frame_id"] == "base_link") == len(steps)
     assert any(tf["parent_frame_id"] == "map" and tf["child_frame_id"] == "local_ned" for tf in transforms)
@@ -275,6 +283,56 @@ def test_a_full_queue_drops_and_counts_and_never_blocks(
     states = by_topic(messages, "/state")
     assert [m["reason"] for m in states] == ["first", *(f"n{i}" for i in range(10))]
     assert by_topic(messages, "/recorder/stats")[-1]["messages_dropped"] == 40
+
+
+def test_writers_on_several_threads_at_once_lose_nothing_and_keep_their_order(tmp_path: Path) -> None:
+    # The callers' side takes no lock (a deque append): four threads and this one write at the same time.
+    per_writer = 2000
+    recorder = Recorder(tmp_path, queue_max_messages=5 * per_writer + 100)
+
+    def write(name: str) -> None:
+        for i in range(per_writer):
+            recorder.write("/state", channels.state_message(float(i), name, "b", f"{name}-{i}"))
+
+    with recorder:
+        threads = [threading.Thread(target=write, args=(f"w{k}",)) for k in range(4)]
+        for thread in threads:
+            thread.start()
+        write("main")
+        for thread in threads:
+            thread.join()
+    assert recorder.stats().messages_dropped == 0
+    messages, _, _ = read_all(recorder.files[0])
+    states = by_topic(messages, "/state")
+    assert len(states) == 5 * per_writer
+    for name in ("main", "w0", "w1", "w2", "w3"):
+        assert [m["reason"] for m in states if m["from_state"] == name] == [f"{name}-{i}" for i in range(per_writer)]
+
+
+def test_backpressure_waits_for_the_writer_and_drops_nothing(
+        tmp_path: Path, gated_writer: tuple[threading.Event, threading.Event]) -> None:
+    """Lock step: with the writer held, a full queue makes the caller wait instead of dropping."""
+    entered, release = gated_writer
+    recorder = Recorder(tmp_path, queue_max_messages=10, backpressure=True)
+    written = threading.Event()
+
+    def produce() -> None:
+        for i in range(200):
+            recorder.write("/state", channels.state_message(float(i), "a", "b", f"n{i}"))
+        written.set()
+
+    with recorder:
+        producer = threading.Thread(target=produce)
+        producer.start()
+        assert entered.wait(10.0), "the writer never took the first message"
+        assert not written.wait(0.3), "the producer went on past a full queue"
+        assert recorder.stats().messages_dropped == 0
+        release.set()
+        producer.join(30.0)
+        assert written.is_set()
+    messages, _, _ = read_all(recorder.files[0])
+    assert [m["reason"] for m in by_topic(messages, "/state")] == [f"n{i}" for i in range(200)]
+    assert by_topic(messages, "/recorder/stats")[-1]["messages_dropped"] == 0
 
 
 def test_async_with_and_close_never_block_the_loop(
