@@ -132,8 +132,9 @@ def test_daemon_tracks_a_path_against_the_simulator_process_and_logs_it(tmp_path
     run_log = load_run(logs)
     assert run_log.steps and run_log.failsafes == []
     assert [event.to_state for event in run_log.states] == ["waiting", "arming", "tracking", "stopping", "idle"]
-    last = run_log.steps[-1]
-    assert abs(last.pose.x_m - 3.0) < 0.3 and abs(last.pose.y_m - 0.8) < 0.3
+    # Review keeps counts, not steps: the last step's pose is read from the log itself.
+    last_pose = recorded(tmp_path)["/tracker/step"][-1]["pose"]
+    assert abs(last_pose["x_m"] - 3.0) < 0.3 and abs(last_pose["y_m"] - 0.8) < 0.3
     summary = run_log.summaries[-1]
     assert summary["receive_lag_max_s"] >= 0.0 and summary["receive_lag_limit_s"] == liveness_s(1.0)
     # Every received frame carries its measured lag.
