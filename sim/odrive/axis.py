@@ -20,16 +20,16 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+# The CANSimple command ids are the driver's (one definition of the protocol for both sides).
+from drivers.odrive.protocol import (
+    CMD_CLEAR_ERRORS,
+    CMD_SET_AXIS_STATE,
+    CMD_SET_CONTROLLER_MODE,
+    CMD_SET_INPUT_VEL,
+)
+
 logger = logging.getLogger(__name__)
 
-# CANSimple command ids (firmware 0.6), the DBC frame ids of node 0.
-CMD_HEARTBEAT = 0x01
-CMD_GET_ERROR = 0x03
-CMD_SET_AXIS_STATE = 0x07
-CMD_GET_ENCODER_ESTIMATES = 0x09
-CMD_SET_CONTROLLER_MODE = 0x0B
-CMD_SET_INPUT_VEL = 0x0D
-CMD_CLEAR_ERRORS = 0x18
 #: A command id no CANSimple message uses: what an unknown frame looks like.
 CMD_UNUSED = 0x1E
 

@@ -17,10 +17,9 @@ from typing import Any
 
 import can
 
+from drivers.odrive.protocol import CMD_GET_ENCODER_ESTIMATES, CMD_HEARTBEAT
 from sim.odrive.axis import (
     AXIS_STATE_IDLE,
-    CMD_GET_ENCODER_ESTIMATES,
-    CMD_HEARTBEAT,
     CMD_UNUSED,
     ERROR_DRV_FAULT,
     SIDES,

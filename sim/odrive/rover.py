@@ -36,12 +36,9 @@ from typing import Any, Self
 import can
 import cantools
 
+from drivers.odrive.protocol import CMD_GET_ENCODER_ESTIMATES, CMD_GET_ERROR, CMD_HEARTBEAT, CMD_SET_INPUT_VEL
 from service.tracking.types import Pose2D, WheelSpeeds
 from sim.odrive.axis import (
-    CMD_GET_ENCODER_ESTIMATES,
-    CMD_GET_ERROR,
-    CMD_HEARTBEAT,
-    CMD_SET_INPUT_VEL,
     EmulatedAxis,
     arbitration_id,
 )
