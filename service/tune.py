@@ -391,6 +391,9 @@ def tune(config: DaemonConfig, config_name: str, paths: Sequence[TunePath], n_ca
         signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C ends at once
 
     previous = signal.signal(signal.SIGINT, on_sigint)
+    print(f"neurotrack tune: searching {n_candidates} candidates over {len(paths)} path(s), then the best "
+          f"{STAGE2_CANDIDATES} over {len(variation_set)} rover variations; Ctrl-C stops with the best so far",
+          file=sys.stderr, flush=True)
     started = time.perf_counter()
     try:
         stage1, complete1, steps1 = evaluate(rover, candidates, paths, variation_set[:1], progress, stop)

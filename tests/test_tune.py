@@ -67,7 +67,10 @@ def test_ctrl_c_stops_the_search_cleanly(tmp_path: Path) -> None:
         [sys.executable, "-m", "service.cli", "tune", "--config", str(config), "--path", str(path),
          "--candidates", "4000", "--json", "--png", str(tmp_path / "t.png")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=Path(__file__).parents[1])
-    time.sleep(8.0)  # into the search (how far it got does not matter)
+    assert process.stderr is not None
+    started = process.stderr.readline()  # the search announces itself once SIGINT is its own
+    assert "Ctrl-C stops with the best so far" in started, started
+    time.sleep(2.0)  # into the search (how far it got does not matter)
     process.send_signal(signal.SIGINT)
     out, err = process.communicate(timeout=120)
     assert "Traceback" not in err
