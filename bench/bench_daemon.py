@@ -960,10 +960,13 @@ def sitl_cpu(seconds: float) -> tuple[float, float] | None:
         received = 0
         from mcap.reader import make_reader
 
+        from service.recording.channels import raw_records
+
         for path in sorted((work / "logs").glob("*.mcap")):
             with path.open("rb") as f:
                 for _, _, message in make_reader(f).iter_messages(topics=["/mavlink/rx"]):
-                    received += t0 <= json.loads(message.data)["t_monotonic_s"] <= t1
+                    received += sum(t0 <= record["t_monotonic_s"] <= t1
+                                    for record in raw_records(json.loads(message.data), "/mavlink/rx"))
     return (cpu1 - cpu0) / (t1 - t0), received / (t1 - t0)
 
 

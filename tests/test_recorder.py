@@ -27,6 +27,8 @@ from typing import Any
 
 import jsonschema  # type: ignore[import-untyped]
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from service.recording import channels
@@ -202,6 +204,82 @@ def test_stats_come_at_least_once_a_second_and_bad_records_are_counted(tmp_path:
 
 
 # --- rotation --------------------------------------------------------------------------------
+
+_ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True) | st.integers(-10**6, 10**6)
+
+
+@settings(max_examples=300, deadline=None)
+@given(x=_ANY_FLOAT, y=_ANY_FLOAT, theta=_ANY_FLOAT, dx=_ANY_FLOAT, time_ns=st.integers(-10**12, 2**63))
+def test_a_step_written_as_text_is_the_messages_the_encoder_writes(x: float, y: float, theta: float, dx: float,
+                                                                    time_ns: int) -> None:
+    step = make_step(3)
+    step.pose = Pose2D(x, y, theta)
+    step.desired = Pose2D(dx, y, theta)
+    try:
+        expected = [(topic, json.loads(channels.encode(m))) for topic, m in channels.step_messages(step, time_ns)]
+    except ValueError:
+        with pytest.raises(ValueError, match="not JSON compliant"):
+            channels.encoded_step_messages(step, time_ns)
+        return
+    got = [(topic, json.loads(data)) for topic, data in channels.encoded_step_messages(step, time_ns)]
+    assert got == expected
+
+
+def test_raw_traffic_is_recorded_a_batch_at_a_time_with_every_frame_in_order(tmp_path: Path) -> None:
+    frames = [{"t_monotonic_s": 2000.0 + 0.001 * i, "lag_s": 0.0001, "arbitration_id": 0x29 if i % 2 else 0x09,
+               "dlc": 8, "data_hex": f"{i:016x}", "is_error_frame": False, "is_remote_frame": False,
+               "node_id": i % 2, "name": "Get_Encoder_Estimates",
+               "signals": {"Pos_Estimate": 0.5 * i, "Vel_Estimate": -1.0}} for i in range(300)]
+    sent = [{"t_monotonic_s": 2000.0005 + 0.01 * i, "arbitration_id": 0x0D, "dlc": 8, "data_hex": "00" * 8,
+             "is_error_frame": False, "is_remote_frame": False, "name": "Set_Input_Vel",
+             "signals": {"Input_Vel": 0.1 * i, "Input_Torque_FF": 0.0}} for i in range(30)]
+    recorder = Recorder(tmp_path, recover_on_start=False)
+    with recorder:
+        for i, frame in enumerate(frames):
+            recorder.tap("/can/rx", frame)
+            if i % 10 == 0:
+                recorder.tap("/can/tx", sent[i // 10])
+        recorder.write_step(make_step(1))
+    messages, _, schemas = read_all(recorder.files[0])
+    assert schemas["/can/rx"][0] == "neurotrack.RawTrafficBatch"
+    validator = jsonschema.Draft202012Validator(json.loads(schemas["/can/rx"][1]))
+    batches = by_topic(messages, "/can/rx")
+    for batch in batches:
+        validator.validate(batch)
+        assert batch["count"] == len(batch["frames"])
+        assert batch["t_monotonic_s"] == batch["frames"][0]["t_monotonic_s"]
+    # far fewer messages than frames, and every frame back in the order it came, with all its fields
+    assert len(batches) < len(frames) // 4
+    assert [f for b in batches for f in channels.raw_records(b, "/can/rx")] == frames
+    assert [f for b in by_topic(messages, "/can/tx") for f in channels.raw_records(b, "/can/tx")] == sent
+    assert recorder.stats().messages_rejected == 0
+
+
+def test_a_bad_raw_record_is_refused_alone_and_the_rest_of_its_batch_is_written(tmp_path: Path) -> None:
+    recorder = Recorder(tmp_path, recover_on_start=False)
+    with recorder:
+        for i in range(20):
+            value = math.nan if i == 7 else float(i)  # NaN is not JSON
+            recorder.tap("/mavlink/rx", {"t_monotonic_s": 10.0 + i, "msg_type": "LOCAL_POSITION_NED", "msg_id": 32,
+                                         "sysid": 1, "compid": 1, "seq": i, "fields": {"x": value}})
+    messages, _, _ = read_all(recorder.files[0])
+    records = [f for b in by_topic(messages, "/mavlink/rx") for f in channels.raw_records(b, "/mavlink/rx")]
+    assert [r["seq"] for r in records] == [i for i in range(20) if i != 7]
+    assert recorder.stats().messages_rejected == 1
+
+
+def test_raw_records_read_the_old_one_frame_layout_and_name_what_is_wrong() -> None:
+    old = {"t_monotonic_s": 5.0, "arbitration_id": 0x29, "dlc": 8, "data_hex": "00" * 8,
+           "is_error_frame": False, "is_remote_frame": False}
+    assert channels.raw_records(old, "/can/rx") == [old]
+    with pytest.raises(channels.MessageDecodeError, match=r"/can/rx: missing field 't_monotonic_s'"):
+        channels.raw_records({"arbitration_id": 1}, "/can/rx")
+    with pytest.raises(channels.MessageDecodeError, match=r"/can/rx.frames\[1\]: field 't_monotonic_s'"):
+        channels.raw_records({"t_monotonic_s": 1.0, "count": 2, "frames": [old, {**old, "t_monotonic_s": "x"}]},
+                             "/can/rx")
+    with pytest.raises(channels.MessageDecodeError, match="not a list of records"):
+        channels.raw_records({"t_monotonic_s": 1.0, "count": 1, "frames": "abc"}, "/can/rx")
+
 
 def test_rotation_by_size_keeps_every_message_in_complete_files(tmp_path: Path) -> None:
     recorder = Recorder(tmp_path, rotate_max_bytes=40_000, flush_interval_s=0.05,

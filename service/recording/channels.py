@@ -363,8 +363,28 @@ RAW_TRAFFIC_SCHEMA["properties"].update({
 })
 
 
+#: Raw traffic is recorded a batch at a time: one message holds the frames (or MAVLink messages) that
+#: came within one look of the writer thread (some 50 ms), each in the layout of
+#: :data:`RAW_TRAFFIC_SCHEMA`, in the order they were seen. A message per frame cost the daemon an
+#: MCAP record and a JSON encoding each, some 400 a second on CAN. Logs written before hold one
+#: record per message; :func:`raw_records` reads both.
+RAW_TRAFFIC_BATCH_SCHEMA: Final = _object(
+    {
+        "t_monotonic_s": _described(_NUMBER, "when the first frame of the batch was sent or received, monotonic s"),
+        "count": _described(_COUNT, "how many frames the batch holds"),
+        "frames": {"type": "array", "items": RAW_TRAFFIC_SCHEMA,
+                   "description": "the frames or messages, in the order the driver saw them"},
+    },
+    title="neurotrack.RawTrafficBatch",
+    description="Raw frames or messages as a driver saw them, a batch at a time",
+)
+
+#: The raw-traffic topics, recorded a batch at a time.
+RAW_TOPICS: Final = frozenset({TOPIC_CAN_RX, TOPIC_CAN_TX, TOPIC_MAVLINK_RX, TOPIC_MAVLINK_TX})
+
+
 def _raw(topic: str, what: str) -> ChannelSpec:
-    return ChannelSpec(topic, "neurotrack.RawTraffic", RAW_TRAFFIC_SCHEMA, what)
+    return ChannelSpec(topic, "neurotrack.RawTrafficBatch", RAW_TRAFFIC_BATCH_SCHEMA, what)
 
 
 CHANNELS: Final[Mapping[str, ChannelSpec]] = {
@@ -540,6 +560,59 @@ def step_messages(step: TrackerStep, time_ns: int) -> list[tuple[str, JsonObject
         (TOPIC_POSE, pose_in_frame_message(step.pose, time_ns)),
         (TOPIC_DESIRED_POSE, pose_in_frame_message(step.desired, time_ns)),
         (TOPIC_TF, base_link_transform_message(step.pose, time_ns)),
+    ]
+
+
+def raw_batch_message(records: Sequence[Mapping[str, Any]]) -> JsonObject:
+    """One raw-traffic message holding ``records`` (at least one), each a driver's tap record."""
+    return {"t_monotonic_s": records[0]["t_monotonic_s"], "count": len(records), "frames": list(records)}
+
+
+def raw_records(message: Mapping[str, Any], topic: str = "raw traffic") -> list[JsonObject]:
+    """The frames of a raw-traffic message, in order: a batch's ``frames``, or, from a log written
+    before batches, the message itself. :class:`MessageDecodeError` names what is wrong."""
+    if "frames" not in message:
+        _float(message, "t_monotonic_s", topic)
+        return [dict(message)]
+    frames = message["frames"]
+    if not isinstance(frames, list) or not all(isinstance(frame, dict) for frame in frames):
+        raise MessageDecodeError(f"{topic}: field 'frames' is not a list of records")
+    for i, frame in enumerate(frames):
+        _float(frame, "t_monotonic_s", f"{topic}.frames[{i}]")
+    return frames
+
+
+# The three messages a step adds for Foxglove's 3D view, written straight to JSON text: the same
+# messages as pose_in_frame_message and base_link_transform_message through encode(), at a third of
+# the cost (the recorder writes them a hundred times a second).
+_POSE_IN_FRAME_JSON: Final = (
+    '{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"' + FRAME_LOCAL_NED + '","pose":{"position":'
+    '{"x":%r,"y":%r,"z":0.0},"orientation":{"x":0.0,"y":0.0,"z":%r,"w":%r}}}')
+_BASE_LINK_TRANSFORM_JSON: Final = (
+    '{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"' + FRAME_LOCAL_NED + '","child_frame_id":"'
+    + FRAME_BASE_LINK + '","translation":{"x":%r,"y":%r,"z":0.0},"rotation":{"x":0.0,"y":0.0,"z":%r,"w":%r}}')
+
+
+def _finite_pose(pose: Pose2D) -> tuple[float, float, float, float]:
+    """x, y and the yaw quaternion's z, w of ``pose``; ``ValueError`` (as :func:`encode`) if not finite."""
+    x, y, theta = float(pose.x_m), float(pose.y_m), float(pose.theta_rad)
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(theta)):
+        raise ValueError(f"Out of range float values are not JSON compliant: {pose}")
+    half = 0.5 * theta
+    return x, y, math.sin(half), math.cos(half)
+
+
+def encoded_step_messages(step: TrackerStep, time_ns: int) -> list[tuple[str, bytes]]:
+    """:func:`step_messages`, each message encoded as :func:`encode` would (``ValueError`` for a value
+    that is not finite)."""
+    stamp = foxglove_time(time_ns)
+    sec, nsec = stamp["sec"], stamp["nsec"]
+    pose = _finite_pose(step.pose)
+    return [
+        (TOPIC_STEP, encode(step_message(step))),
+        (TOPIC_POSE, (_POSE_IN_FRAME_JSON % (sec, nsec, *pose)).encode()),
+        (TOPIC_DESIRED_POSE, (_POSE_IN_FRAME_JSON % (sec, nsec, *_finite_pose(step.desired))).encode()),
+        (TOPIC_TF, (_BASE_LINK_TRANSFORM_JSON % (sec, nsec, *pose)).encode()),
     ]
 
 

@@ -10,7 +10,10 @@ wake-up per item costs the caller a lock and both threads a context switch,
 hundreds of times a second): it looks at the queue every ``WRITER_INTERVAL_S``
 and takes what came meanwhile; it lets the GIL go every
 ``ITEMS_PER_GIL_YIELD`` items, so that the event loop never waits behind a
-batch.
+batch. Raw traffic (``/can/*``, ``/mavlink/*``) taken in one look becomes one
+message per topic (:data:`service.recording.channels.RAW_TRAFFIC_BATCH_SCHEMA`):
+hundreds of frames a second cost a few records, not one MCAP record and one
+JSON encoding each.
 
 ``mcap.writer.Writer.flush()`` (public since mcap 1.4) ends the chunk in
 progress, writes it with its message index and flushes the stream. The thread
@@ -217,14 +220,23 @@ class WriterThread:
         items = self.queue
         if not items and wait_s is not None:
             self._stop_event.wait(min(wait_s, WRITER_INTERVAL_S))
-        handled = 0
+        handled = encoded = 0
+        raw: dict[str, list[Item]] = {}
         while items and handled < BATCH:
             item = items.popleft()
-            if item is not STOP:
-                self._handle(opened, item)
-                handled += 1
-                if handled % ITEMS_PER_GIL_YIELD == 0:
-                    time.sleep(0)  # releases the GIL: a waiting event loop runs now, not in 5 ms
+            if item is STOP:
+                continue
+            handled += 1
+            if item[0] == KIND_MESSAGE and item[1] in channels.RAW_TOPICS:
+                raw.setdefault(item[1], []).append(item)  # written below, one message per topic
+                continue
+            self._handle(opened, item)
+            encoded += 1
+            if encoded % ITEMS_PER_GIL_YIELD == 0:
+                time.sleep(0)  # releases the GIL: a waiting event loop runs now, not in 5 ms
+        for topic, batch in raw.items():
+            self._handle_raw(opened, topic, batch)
+            time.sleep(0)
         return handled
 
     def _handle(self, opened: OpenFile, item: Item) -> None:
@@ -233,21 +245,51 @@ class WriterThread:
             if isinstance(log_time_ns, bool) or not isinstance(log_time_ns, int) or not 0 <= log_time_ns < 2**64:
                 raise ValueError(f"log_time_ns={log_time_ns!r} is not an unsigned 64-bit nanosecond time")
             if kind == KIND_STEP:
-                encoded = [(t, channels.encode(m)) for t, m in channels.step_messages(payload, log_time_ns)]
+                encoded = channels.encoded_step_messages(payload, log_time_ns)
+            elif topic in channels.RAW_TOPICS:
+                encoded = [(topic, channels.encode(channels.raw_batch_message([payload])))]
             else:
                 if topic not in channels.CHANNELS:
                     raise ValueError(f"unknown topic {topic!r} (not in service.recording.channels.CHANNELS)")
                 encoded = [(topic, channels.encode(payload))]
-        except (TypeError, ValueError, AttributeError) as exc:
-            with self._lock:
-                self.rejected += count
-            if topic not in self._rejected_topics:
-                self._rejected_topics.add(topic)
-                logger.warning("recorder refused a message on %s: %s (further ones on this topic are "
-                               "counted in %s, not logged)", topic, exc, channels.TOPIC_RECORDER_STATS)
+        except (TypeError, ValueError, AttributeError, KeyError) as exc:
+            self._reject(topic, count, exc)
             return
         for t, data in encoded:
             opened.add(t, data, log_time_ns)
+
+    def _handle_raw(self, opened: OpenFile, topic: str, batch: list[Item]) -> None:
+        """Raw traffic of one topic taken in one look: one message (:data:`channels.RAW_TRAFFIC_BATCH_SCHEMA`)
+        at the first record's log time. A record that cannot be written (a bad log time, not JSON) is
+        refused and counted alone; the others are written."""
+        good: list[Item] = []
+        for item in batch:
+            log_time_ns = item[3]
+            if isinstance(log_time_ns, bool) or not isinstance(log_time_ns, int) or not 0 <= log_time_ns < 2**64:
+                self._reject(topic, item[4], ValueError(
+                    f"log_time_ns={log_time_ns!r} is not an unsigned 64-bit nanosecond time"))
+            else:
+                good.append(item)
+        if not good:
+            return
+        try:
+            data = channels.encode(channels.raw_batch_message([item[2] for item in good]))
+        except (TypeError, ValueError, AttributeError, KeyError):
+            if len(good) == 1:
+                self._handle(opened, good[0])  # refused and counted there, with the reason
+                return
+            for item in good:  # find the bad record(s); the others still go in, one batch each
+                self._handle_raw(opened, topic, [item])
+            return
+        opened.add(topic, data, good[0][3])
+
+    def _reject(self, topic: str, count: int, exc: Exception) -> None:
+        with self._lock:
+            self.rejected += count
+        if topic not in self._rejected_topics:
+            self._rejected_topics.add(topic)
+            logger.warning("recorder refused a message on %s: %s (further ones on this topic are "
+                           "counted in %s, not logged)", topic, exc, channels.TOPIC_RECORDER_STATS)
 
     def _rotation_due(self, opened: OpenFile, now: float) -> bool:
         if self.rotate_max_bytes is not None and opened.size_bytes() >= self.rotate_max_bytes:

@@ -23,6 +23,7 @@ from typing import Any
 import pytest
 from mcap.reader import make_reader
 
+from service.recording import channels
 from service.recording.review import load_run
 from tests.vcan.pace import REPO, guard_s, liveness_s
 
@@ -138,7 +139,8 @@ def test_daemon_tracks_a_path_against_the_simulator_process_and_logs_it(tmp_path
     summary = run_log.summaries[-1]
     assert summary["receive_lag_max_s"] >= 0.0 and summary["receive_lag_limit_s"] == liveness_s(1.0)
     # Every received frame carries its measured lag.
-    assert all("lag_s" in frame for frame in recorded(tmp_path)["/can/rx"])
+    frames = [frame for batch in recorded(tmp_path)["/can/rx"] for frame in channels.raw_records(batch, "/can/rx")]
+    assert frames and all("lag_s" in frame for frame in frames)
 
 
 def test_an_interface_going_down_is_a_can_fault_and_the_rover_stops(tmp_path: Path) -> None:
