@@ -415,8 +415,11 @@ def child_can_daemon(rate_hz: float, record: bool, seconds: float, measure: str)
 
         import contextlib
         import io
+
+        from service import schedule
+
         with contextlib.redirect_stdout(io.StringIO()):
-            summary = asyncio.run(main())
+            summary = schedule.run(main())  # the event loop neurotrack run makes
         simulator.stop()
         if listener is not None:
             listener.stop()

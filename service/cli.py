@@ -131,10 +131,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.no_live or args.live:
         config = _with_live_address(config, None if args.no_live else args.live)
     from drivers.interfaces import DriverInitError
+    from service import schedule
     from service.runtime import EXIT_OK, EXIT_STARTUP
 
     try:
-        summary = asyncio.run(run_daemon(config, base_dir, text, source))
+        summary = schedule.run(run_daemon(config, base_dir, text, source))  # a loop with fine timers
     except DriverInitError as exc:  # no such CAN interface, a busy serial port, a port already bound
         print(f"neurotrack: cannot start: {exc}", file=sys.stderr)
         return EXIT_STARTUP

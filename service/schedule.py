@@ -13,9 +13,56 @@ from __future__ import annotations
 
 import asyncio
 import math
-from collections.abc import Callable
+import select
+import selectors
+from collections.abc import Callable, Coroutine
+from typing import Any, Final, TypeVar
 
 from service.systemd import SystemdNotifier
+
+T = TypeVar("T")
+
+#: select()'s limit: it cannot wait on a file descriptor at or above this (FD_SETSIZE).
+SELECT_FD_LIMIT: Final = 1024
+
+
+if hasattr(selectors, "EpollSelector"):
+
+    class FineTimeoutSelector(selectors.EpollSelector):
+        """epoll, with timeouts to the microsecond.
+
+        ``epoll_wait`` takes its timeout in whole milliseconds, rounded up: a timer due in 0.3 ms
+        fires after 1 ms. A 1 kHz schedule then wakes 0.5-1 ms late every cycle, and any hiccup on
+        top is a missed period. ``select()`` takes microseconds, and the epoll descriptor itself is
+        readable while any descriptor it watches has an event: so a wait with a timeout is a
+        ``select()`` on that one descriptor, then the events are taken with a zero timeout. (Should
+        the epoll descriptor be numbered past select()'s limit, the wait is epoll's own.)"""
+
+        def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
+            if timeout is not None and timeout > 0.0 and self.fileno() < SELECT_FD_LIMIT:
+                select.select([self.fileno()], [], [], timeout)
+                timeout = 0.0
+            return super().select(timeout)
+
+    def fine_selector() -> selectors.BaseSelector:
+        """The event loop's selector: :class:`FineTimeoutSelector`."""
+        return FineTimeoutSelector()
+else:  # no epoll (not Linux): the platform's own
+
+    def fine_selector() -> selectors.BaseSelector:
+        """The event loop's selector: the platform's default (no epoll here)."""
+        return selectors.DefaultSelector()
+
+
+def new_event_loop() -> asyncio.AbstractEventLoop:
+    """The daemon's event loop: asyncio's selector loop on :func:`fine_selector`."""
+    return asyncio.SelectorEventLoop(fine_selector())
+
+
+def run(main: Coroutine[Any, Any, T]) -> T:
+    """``asyncio.run(main)`` on :func:`new_event_loop`."""
+    with asyncio.Runner(loop_factory=new_event_loop) as runner:
+        return runner.run(main)
 
 
 def _release(waiter: asyncio.Future[None]) -> None:

@@ -649,3 +649,18 @@ def test_each_new_pose_is_announced_once_to_the_control_loop() -> None:
             assert announced[-1] is r.odometry.latest()
 
     asyncio.run(scenario())
+
+
+def test_an_axis_snapshot_is_made_once_per_change_and_always_shows_the_record_as_it_is() -> None:
+    from drivers.odrive.link import _AxisRecord
+
+    record = _AxisRecord("left", AxisConfig(3, 1))
+    first = record.snapshot()
+    assert record.snapshot() is first  # asked again without a change: the same snapshot
+    record.axis_error = 0x40
+    record.wheel_vel_radps = 2.5
+    changed = record.snapshot()
+    assert changed is not first and (changed.axis_error, changed.wheel_vel_radps, changed.node_id) == (0x40, 2.5, 3)
+    assert (first.axis_error, first.wheel_vel_radps) == (0, None)  # a snapshot taken before stays as it was
+    record.heartbeat_count += 1
+    assert record.snapshot().heartbeat_count == 1

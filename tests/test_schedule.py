@@ -10,6 +10,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
+from typing import Any
+
+import pytest
 
 from service.schedule import FixedRateSchedule
 from service.systemd import SystemdNotifier
@@ -105,3 +108,73 @@ def test_a_cancelled_wait_leaves_the_schedule_usable() -> None:
     start, ran, sched = asyncio.run(scenario())
     assert ran < start + 10.0
     assert sched.cycles == 1
+
+
+# --- the daemon's event loop: epoll with microsecond timeouts ----------------------------------------------
+
+
+def test_the_fine_selector_waits_with_the_timeout_as_given_and_still_reports_every_event(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import select
+    import selectors
+    import socket
+
+    from service import schedule as schedule_module
+
+    waits: list[float | None] = []
+    real_select = select.select
+
+    def spy(r: Any, w: Any, x: Any, timeout: float | None = None) -> Any:
+        waits.append(timeout)
+        return real_select(r, w, x, timeout)
+
+    selector = schedule_module.fine_selector()
+    a, b = socket.socketpair()
+    try:
+        key = selector.register(a, selectors.EVENT_READ, "the socket")
+        monkeypatch.setattr(select, "select", spy)
+        assert selector.select(0.0003) == []  # nothing to read: the wait ends by its timeout
+        assert waits == [0.0003]  # handed on as it is, not rounded up to epoll's whole milliseconds
+        b.send(b"x")
+        assert selector.select(5.0) == [(key, selectors.EVENT_READ)]
+        assert selector.select(0) == [(key, selectors.EVENT_READ)]  # level-triggered, as epoll's own
+        assert waits == [0.0003, 5.0]  # a zero timeout is epoll's own poll
+    finally:
+        selector.close()
+        a.close()
+        b.close()
+
+
+def test_the_daemon_loop_runs_timers_sockets_and_cancellation() -> None:
+    from service import schedule as schedule_module
+
+    async def main() -> list[str]:
+        seen: list[str] = []
+        loop = asyncio.get_running_loop()
+        fired = loop.create_future()
+        loop.call_later(0.0005, fired.set_result, "timer")
+        seen.append(await fired)
+        reader, writer = await asyncio.open_connection(*await _echo_server())
+        writer.write(b"ping\n")
+        seen.append((await reader.readline()).decode().strip())
+        writer.close()
+        sleeper = asyncio.create_task(asyncio.sleep(10.0))
+        await asyncio.sleep(0)
+        sleeper.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await sleeper
+        seen.append("cancelled" if sleeper.cancelled() else "not cancelled")
+        return seen
+
+    assert schedule_module.run(main()) == ["timer", "ping", "cancelled"]
+
+
+async def _echo_server() -> tuple[str, int]:
+    async def echo(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        writer.write(await reader.readline())
+        await writer.drain()
+        writer.close()
+
+    server = await asyncio.start_server(echo, "127.0.0.1", 0)
+    host, port = server.sockets[0].getsockname()[:2]
+    return host, port

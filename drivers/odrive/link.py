@@ -45,7 +45,7 @@ import math
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -163,8 +163,23 @@ class _AxisRecord:
     wheel_pos_rad: float | None = None
     wheel_vel_radps: float | None = None
     estimate_monotonic_s: float | None = None
+    #: The snapshot of the record as it is now; any change of a field drops it (``__setattr__``). The
+    #: control loop asks for a snapshot some ten times a cycle (faults, feedback, the failsafes) and
+    #: the record changes a few hundred times a second: made once per change, not once per question.
+    _snapshot: AxisSnapshot | None = field(default=None, repr=False, compare=False)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        object.__setattr__(self, name, value)
+        if name != "_snapshot":
+            object.__setattr__(self, "_snapshot", None)
 
     def snapshot(self) -> AxisSnapshot:
+        snapshot = self._snapshot
+        if snapshot is None:
+            snapshot = self._snapshot = self._make_snapshot()
+        return snapshot
+
+    def _make_snapshot(self) -> AxisSnapshot:
         return AxisSnapshot(
             side=self.side,
             node_id=self.config.node_id,
