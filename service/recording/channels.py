@@ -364,7 +364,7 @@ RAW_TRAFFIC_SCHEMA["properties"].update({
 
 
 #: Raw traffic is recorded a batch at a time: one message holds the frames (or MAVLink messages) that
-#: came within one look of the writer thread (some 50 ms), each in the layout of
+#: came within one look of the writer thread (some 0.2 s), each in the layout of
 #: :data:`RAW_TRAFFIC_SCHEMA`, in the order they were seen. A message per frame cost the daemon an
 #: MCAP record and a JSON encoding each, some 400 a second on CAN. Logs written before hold one
 #: record per message; :func:`raw_records` reads both.

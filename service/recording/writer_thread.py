@@ -50,8 +50,10 @@ STATS_INTERVAL_S: Final = 1.0
 #: Items the writer thread handles before it looks at its clocks again.
 BATCH: Final = 256
 #: How long the writer thread sleeps between looks at its queue (what a record may wait before it is
-#: encoded; a crash loses at most ``flush_interval_s`` anyway).
-WRITER_INTERVAL_S: Final = 0.05
+#: encoded; a crash loses at most ``flush_interval_s`` anyway, and the live view has its own path).
+#: Each look costs the thread a wake-up and the raw traffic a message per topic: 0.2 s rather than
+#: 0.05 s took the thread from some 1.6 % to 1.3 % of a core in bench_daemon's CAN run at 100 Hz.
+WRITER_INTERVAL_S: Final = 0.2
 #: Items the writer thread handles before it lets other threads have the GIL: without this it keeps the
 #: interpreter for a whole batch (milliseconds), and the control loop waits up to the switch interval
 #: (5 ms) for it, which a 1 kHz loop cannot.
