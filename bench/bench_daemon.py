@@ -37,7 +37,10 @@ with the load in mind; the script prints the load average it started with).
    (against a light stand-in for the axes on a thread) and the MAVLink daemon
    (vehicle in its own process, cycle times read back from the daemon's MCAP
    log): periods left without a cycle and the spread of the period between
-   cycles; baseline: a bare asyncio absolute schedule at the same rate.
+   cycles; baselines: a bare asyncio absolute schedule at the same rate (it
+   catches up rather than skipping, so it never misses by this count), and the
+   daemon's own schedule and event loop doing nothing, which skips as the
+   daemon does: its misses are what the machine's load alone costs.
 
 Targets (printed next to the figures): daemon with recording <= 3 % of a core;
 CAN receive >= 10,000 frames/s with lag p99 < 2 ms; pose->wire p50 <= 2x the
@@ -455,6 +458,29 @@ def child_bare_loop(rate_hz: float, seconds: float) -> dict[str, Any]:
         return {"cpu_fraction": (process_cpu_s() - cpu0) / (time.monotonic() - t0), "command_times": starts}
 
     return asyncio.run(main())
+
+
+def child_bare_schedule(rate_hz: float, seconds: float) -> dict[str, Any]:
+    """The loop floor: the daemon's own schedule on the daemon's event loop, doing nothing per cycle. Like
+    the daemon it skips (and counts) the periods a late cycle overran, so its misses are the machine's."""
+    from service import schedule
+    from service.systemd import SystemdNotifier
+
+    async def main() -> dict[str, Any]:
+        clock = schedule.FixedRateSchedule(1.0 / rate_hz, time.monotonic, SystemdNotifier({}))
+        starts: list[float] = []
+        clock.restart(time.monotonic())
+        begin_s = time.monotonic() + 1.0
+        end_s = begin_s + seconds
+        while True:
+            now = await clock.wait_for_deadline()
+            if now >= begin_s:
+                starts.append(now)
+            if now >= end_s:
+                break
+        return {"command_times": starts}
+
+    return schedule.run(main())
 
 
 def run_child(args: list[str], timeout_s: float = 180.0) -> dict[str, Any]:
@@ -1094,20 +1120,25 @@ def stage_loop(seconds: float) -> None:
     print("   CAN: a light stand-in for the axes on a thread of the daemon's process (it shares the GIL);\n"
           "   MAVLink: the vehicle in its own process, the cycle times read back "
           "from the daemon's MCAP log;\n   missed: periods without a cycle (the schedule skips the periods a "
-          "late cycle overran); a cycle reacting to a pose runs early in its period, so periods spread up to 2x")
+          "late cycle overran); a cycle reacting to a pose runs early in its period, so periods spread up to 2x;\n"
+          "   bare sleep: asyncio.sleep to each deadline, catching up late cycles back to back (it never skips, so\n"
+          "   never misses by this count); bare schedule: the daemon's schedule and event loop with no work, which\n"
+          "   skips like the daemon: its misses are what the machine's load alone costs, the daemon's baseline")
     print(f"   {'rate':>6} {'loop':>14} {'cycles':>7} {'missed':>7} {'miss %':>7} {'period p1':>11} "
-          f"{'period p99':>11} {'period std':>11}  misses vs bare   (target at 1 kHz: < 0.1 %)")
+          f"{'period p99':>11} {'period std':>11}  misses vs bare schedule   (target at 1 kHz: < 0.1 %)")
     for rate in (100.0, 500.0, 1000.0):
-        rows = [("bare", run_child(["bare-loop", str(rate), str(seconds)])["command_times"]),
+        rows = [("bare sleep", run_child(["bare-loop", str(rate), str(seconds)])["command_times"]),
+                ("bare schedule", run_child(["bare-schedule", str(rate), str(seconds)])["command_times"]),
                 ("CAN daemon", run_child(["can-daemon", str(rate), "1", str(seconds), "loop"])["command_times"]),
                 ("MAVLink daemon", asyncio.run(mavlink_loop(rate, seconds)))]
         bare_misses = math.nan
         for name, times in rows:
             cycles, misses, p1, p99, std = loop_figures(times, rate)
             fraction = misses / max(cycles + misses, 1)
-            if name == "bare":
+            if name == "bare schedule":
                 bare_misses = fraction
-            extra = ratio(fraction, bare_misses) if name != "bare" else ""
+            extra = (f"{ratio(fraction, bare_misses)}  ({100 * (fraction - bare_misses):+.2f} points)"
+                     if name not in ("bare sleep", "bare schedule") else "")
             print(f"   {rate:6.0f} {name:>14} {cycles:7d} {misses:7d} {100 * fraction:6.2f}% "
                   f"{ms(p1)} {ms(p99)} {ms(std)}  {extra}")
 
@@ -1124,6 +1155,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             result = child_can_daemon(float(rest[0]), rest[1] == "1", float(rest[2]), rest[3])
         elif kind == "bare-loop":
             result = child_bare_loop(float(rest[0]), float(rest[1]))
+        elif kind == "bare-schedule":
+            result = child_bare_schedule(float(rest[0]), float(rest[1]))
         elif kind == "can-echo":
             result = child_can_echo(float(rest[0]))
         else:

@@ -31,6 +31,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import enum
+import gc
 import logging
 import math
 import time
@@ -129,6 +130,22 @@ class _GuardedTelemetry:
             return self.inner.failed
         except Exception as exc:
             return describe_exception(exc, "the recorder")
+
+
+_start_up_frozen = False
+
+
+def freeze_start_up_objects() -> None:
+    """Once per process, when tracking first starts: collect, then move every object made so far (the
+    modules, the DBC and MAVLink dialect, the config, the path) out of the cyclic collector's sight
+    (:func:`gc.freeze`). They live as long as the process; a full collection walked all of them, some
+    50,000 objects and tens of milliseconds, which at 1 kHz is tens of missed periods at once.
+    Reference counting still frees them; only a cycle among them would outlive its use."""
+    global _start_up_frozen
+    if not _start_up_frozen:
+        _start_up_frozen = True
+        gc.collect()
+        gc.freeze()
 
 
 @dataclass
@@ -291,6 +308,7 @@ class ControlLoop:
 
     async def _track(self, tracker: Tracker) -> Ending:
         """Track until something ends it."""
+        freeze_start_up_objects()
         t0 = self.clock()
         finished_at: float | None = None
         self._goal = tracker.reference.goal

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import subprocess
@@ -29,6 +30,8 @@ def test_tracks_a_straight_path_to_the_end_and_stops() -> None:
     assert [s[1] for s in summary.states] == ["waiting", "arming", "tracking", "stopping", "idle"]
     assert final_distance(observer, (3.0, 0.0)) < config.control.goal_tolerance_m
     assert_commands_within_acceleration_limits(observer, config)
+    # Start-up's objects were put out of the cyclic collector's sight when tracking began.
+    assert gc.get_freeze_count() > 0
 
 
 def test_tracks_the_paper_discrete_path_with_its_corners() -> None:
