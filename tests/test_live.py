@@ -100,24 +100,31 @@ def test_the_live_view_advertises_the_log_channels_and_streams_decodable_message
                     assert channel["schemaName"] == spec.schema_name
                     assert channel["encoding"] == "json" and channel["schemaEncoding"] == "jsonschema"
                     assert json.loads(channel["schema"]) == json.loads(spec.schema_bytes())
-                await client.subscribe("/tracker/step", "/pose", "/tf", "/path/planned", "/state")
+                await client.subscribe("/tracker/step", "/pose", "/tf", "/path/planned", "/state", "/can/rx")
                 await asyncio.sleep(0.2)  # the server applies the subscription on its own threads
                 steps = [make_step(i) for i in range(50)]
                 t0_ns = time.time_ns()
                 for n, step in enumerate(steps):
                     live.write_step(step, log_time_ns=t0_ns + n * 10_000_000)
                 live.write("/state", channels.state_message(1.0, "arming", "tracking", "armed"))
+                frame = {"t_monotonic_s": 5.0, "lag_s": 0.0, "arbitration_id": 0x29, "dlc": 8, "data_hex": "00" * 8,
+                         "is_error_frame": False, "is_remote_frame": False, "node_id": 1}
+                live.tap("/can/rx", frame)
                 got: dict[str, list[tuple[int, dict[str, Any]]]] = {}
                 async for topic, log_time_ns, message in client.messages():
                     got.setdefault(topic, []).append((log_time_ns, message))
                     if len(got.get("/tracker/step", [])) == len(steps) and "/state" in got \
-                            and "/path/planned" in got:
+                            and "/path/planned" in got and "/can/rx" in got:
                         break
             assert [channels.step_from_message(m) for _, m in got["/tracker/step"]] == steps
             assert [t for t, _ in got["/tracker/step"]] == [t0_ns + n * 10_000_000 for n in range(50)]
             assert len(got["/pose"]) == len(steps) and got["/pose"][0][1]["frame_id"] == "local_ned"
             assert channels.planned_path_from_message(got["/path/planned"][0][1]) == path
             assert got["/state"][0][1]["to_state"] == "tracking"
+            # raw traffic in the log's layout (a batch), valid against the schema the channel advertises
+            [(_, batch)] = got["/can/rx"]
+            jsonschema.Draft202012Validator(channels.CHANNELS["/can/rx"].schema).validate(batch)
+            assert channels.raw_records(batch, "/can/rx") == [frame]
         finally:
             live.close()
         live.close()  # twice is safe

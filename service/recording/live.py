@@ -196,6 +196,8 @@ class LiveView:
             if not any(self._channels[name].has_sinks() for name in _STEP_TOPICS):
                 return  # nobody subscribed: not even built
             messages = channels.step_messages(payload, log_time_ns)
+        elif topic in channels.RAW_TOPICS:
+            messages = [(topic, channels.raw_batch_message([payload]))]  # the log's layout, a batch of one
         elif topic in self._channels:
             messages = [(topic, payload)]
         else:
