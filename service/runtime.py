@@ -136,15 +136,16 @@ _start_up_frozen = False
 
 
 def freeze_start_up_objects() -> None:
-    """Once per process, when tracking first starts: collect, then move every object made so far (the
-    modules, the DBC and MAVLink dialect, the config, the path) out of the cyclic collector's sight
-    (:func:`gc.freeze`). They live as long as the process; a full collection walked all of them, some
-    50,000 objects and tens of milliseconds, which at 1 kHz is tens of missed periods at once.
-    Reference counting still frees them; only a cycle among them would outlive its use."""
+    """Once per process, when tracking first starts: move every object made so far (the modules, the
+    DBC and MAVLink dialect, the config, the path) out of the cyclic collector's sight
+    (:func:`gc.freeze`, which costs nothing: it links one list to another). They live as long as the
+    process; a full collection walked all of them, some 50,000 objects and tens of milliseconds,
+    which at 1 kHz is tens of missed periods at once. Reference counting still frees them; only a
+    cycle among them would outlive its use. No collection first: on an 8x slower board that pause
+    (a quarter of a second) left the CAN receive path behind the wire just as tracking began."""
     global _start_up_frozen
     if not _start_up_frozen:
         _start_up_frozen = True
-        gc.collect()
         gc.freeze()
 
 
