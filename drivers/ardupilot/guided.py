@@ -4,7 +4,7 @@
 ready (heartbeat, EKF, pre-arm checks, an origin), sets GUIDED and arms when
 configured to (else waits for a pilot to), streams SET_POSITION_TARGET_LOCAL_NED
 in MAV_FRAME_BODY_NED with forward speed and yaw rate, and reports a pilot
-taking over or the heartbeat stopping.
+taking over, the autopilot rebooting, or the heartbeat stopping.
 
 The type mask of the targets is :data:`~drivers.ardupilot.rover.TYPE_MASK_SPEED_AND_YAW_RATE`.
 """
@@ -28,6 +28,10 @@ from service.tracking.types import DriveCommand
 
 log = logging.getLogger(__name__)
 
+#: How long a heartbeat that shows GUIDED left *and* the vehicle disarmed waits for the autopilot's
+#: clock (SYSTEM_TIME, ATTITUDE: about 1 Hz right after a boot) to say whether it rebooted.
+REBOOT_CONFIRM_S = 1.5
+
 
 class GuidedVelocity(Actuator):
     """Drives ArduPilot Rover in GUIDED with a forward speed and a yaw rate each cycle.
@@ -38,6 +42,16 @@ class GuidedVelocity(Actuator):
     it (``takeover=True``) until the heartbeat shows GUIDED and armed again,
     and no target goes out until :meth:`arm` has succeeded again, so control
     handed back to us is taken up only when the daemon asks for it.
+
+    An autopilot restart is not a takeover: a fresh autopilot also reports a mode
+    other than GUIDED, disarmed. A heartbeat that says it is booting, or a
+    ``time_boot_ms`` that went back (:class:`AutopilotMonitor`), is a reboot: the
+    fault names it and is not a takeover (the daemon stops as for a lost link),
+    and it lasts until :meth:`arm`. A heartbeat that shows GUIDED left and the
+    vehicle disarmed at once is what a restart looks like (a pilot's mode change
+    is announced at once and keeps it armed; a disarm keeps the mode): targets
+    stop at once, and the autopilot's clock has :data:`REBOOT_CONFIRM_S` to show
+    a reboot before it counts as a takeover.
     """
 
     def __init__(
@@ -58,6 +72,7 @@ class GuidedVelocity(Actuator):
         self._link = link
         self._monitor = AutopilotMonitor(link, log_statustext=True)
         self._monitor.on_heartbeat(self._check_takeover)
+        self._monitor.on_reboot(self._on_reboot)
         self._set_guided_and_arm = set_guided_and_arm
         self._hold_on_stop = hold_on_stop
         self._heartbeat_timeout_s = heartbeat_timeout_s
@@ -68,6 +83,9 @@ class GuidedVelocity(Actuator):
         self._origin_request_period_s = origin_request_period_s
         self._commanding = False
         self._takeover: Fault | None = None
+        self._reboot: Fault | None = None
+        #: Since when a heartbeat showing GUIDED left and disarmed at once awaits the clock, and its cause.
+        self._undecided: tuple[float, str] | None = None
         self._counts = dict.fromkeys(("targets_sent", "targets_dropped", "targets_suppressed",
                                       "targets_non_finite"), 0)
 
@@ -110,7 +128,7 @@ class GuidedVelocity(Actuator):
             await self._set_guided_and_arm_now()
         else:
             await self._wait_for_pilot()
-        self._takeover = None
+        self._takeover = self._reboot = self._undecided = None
         self._commanding = True
         log.info("%s: commanding the autopilot in GUIDED", self.name)
 
@@ -119,7 +137,7 @@ class GuidedVelocity(Actuator):
         if not (math.isfinite(v_mps) and math.isfinite(w_radps)):
             self._counts["targets_non_finite"] += 1
             return
-        if not self._commanding or self._takeover is not None:
+        if not self._commanding or self._takeover is not None or self._reboot is not None:
             self._counts["targets_suppressed"] += 1
             return
         self._send_target(v_mps, w_radps)
@@ -149,18 +167,44 @@ class GuidedVelocity(Actuator):
         if age > self._heartbeat_timeout_s:
             return Fault(f"autopilot heartbeat lost ({age:.1f} s without one, limit "
                          f"{self._heartbeat_timeout_s:g} s)")
+        if self._reboot is not None:
+            return self._reboot
+        if self._undecided is not None:
+            since_s, cause = self._undecided
+            if time.monotonic() - since_s <= REBOOT_CONFIRM_S:
+                return None  # targets are already stopped; the autopilot's clock has not spoken yet
+            self._undecided = None
+            self._takeover = Fault(cause, takeover=True)
+            log.warning("%s: %s", self.name, cause)
         return self._takeover
 
     # -- Internals
 
+    def _on_reboot(self, why: str) -> None:
+        if not (self._commanding or self._undecided is not None) or self._reboot is not None:
+            return
+        self._commanding, self._undecided = False, None
+        self._reboot = Fault(f"autopilot rebooted while commanding ({why}): it restarts disarmed and out of "
+                             "GUIDED; not re-armed")
+        log.warning("%s: %s", self.name, self._reboot.cause)
+
     def _check_takeover(self) -> None:
         mode, armed = self._monitor.custom_mode, self._monitor.armed
+        if self._reboot is not None or self._undecided is not None:
+            return  # decided by arm() and by the autopilot's clock, not by its modes
         if self._takeover is not None:
             if mode == MODE_GUIDED and armed:
                 log.info("%s: control handed back (GUIDED and armed again); targets resume after arm()", self.name)
                 self._takeover = None
             return
         if not self._commanding:
+            return
+        if mode != MODE_GUIDED and not armed:
+            self._commanding = False
+            self._undecided = (time.monotonic(), f"pilot took over: mode {mode_name(mode)} and disarmed "
+                               "(GUIDED left while commanding; the autopilot's clock showed no reboot)")
+            log.warning("%s: GUIDED left and disarmed at once (mode %s): targets stopped; a reboot or a pilot?",
+                        self.name, mode_name(mode))
             return
         if mode != MODE_GUIDED:
             self._takeover = Fault(f"pilot took over: mode {mode_name(mode)} (GUIDED left while commanding)",

@@ -10,22 +10,41 @@ from collections.abc import Callable
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from drivers.ardupilot.geo import GeoOrigin
-from drivers.ardupilot.rover import ekf_ready, severity_level
+from drivers.ardupilot.rover import boot_heartbeat, ekf_ready, severity_level
 from drivers.mavlink import MavlinkLink, MavMessage
 
 log = logging.getLogger(__name__)
 
 _STATUSTEXT_CHUNK_LEN = 50
 _STATUSTEXT_MAX_CHUNKS = 8
+#: A time since boot that goes back by more than this is a reboot; less is reordering.
+REBOOT_TOLERANCE_MS = 200
+#: The messages whose ``time_boot_ms`` is watched for a reboot.
+_TIMED = ("SYSTEM_TIME", "ATTITUDE", "LOCAL_POSITION_NED")
 
 
 class AutopilotMonitor:
-    """Heartbeat, mode, arming, readiness and origin of the target autopilot, as reported."""
+    """Heartbeat, mode, arming, readiness and origin of the target autopilot, as reported.
+
+    It also tells a reboot: a heartbeat that says the autopilot is booting (MAV_STATE_BOOT or
+    UNINIT, or Rover's mode INITIALISING) after one that did not, or a ``time_boot_ms`` of
+    SYSTEM_TIME, ATTITUDE or LOCAL_POSITION_NED that goes back by more than
+    :data:`REBOOT_TOLERANCE_MS`. Listeners given to :meth:`on_reboot` hear why.
+    """
 
     def __init__(self, link: MavlinkLink, *, log_statustext: bool = False) -> None:
         self.heartbeat_monotonic_s: float | None = None
         self.custom_mode: int | None = None
         self.armed = False
+        self.system_status: int | None = None
+        #: What the latest heartbeat says of a boot in progress (``"mode INITIALISING"``), or None.
+        self.booting: str | None = None
+        #: When a reboot was last seen (monotonic), and why.
+        self.reboot_monotonic_s: float | None = None
+        self.reboot_why: str | None = None
+        self._boot_ms: dict[str, int] = {}
+        self._heard_running = False
+        self._reboot_listeners: list[Callable[[str], None]] = []
         self.sys_status_monotonic_s: float | None = None
         self.prearm_healthy = False
         self.ekf_flags: int | None = None
@@ -43,6 +62,8 @@ class AutopilotMonitor:
         link.subscribe("GPS_GLOBAL_ORIGIN", self._on_origin)
         link.subscribe("HOME_POSITION", self._on_home)
         link.subscribe("STATUSTEXT", self._on_statustext)
+        for msg_type in _TIMED:
+            link.subscribe(msg_type, self._on_timed)
 
     async def wait_for(self, condition: Callable[[], bool]) -> None:
         """Return once ``condition()`` holds, re-checked after every report from the autopilot."""
@@ -54,15 +75,43 @@ class AutopilotMonitor:
         """Call ``listener()`` after each autopilot heartbeat is taken in."""
         self._heartbeat_listeners.append(listener)
 
+    def on_reboot(self, listener: Callable[[str], None]) -> None:
+        """Call ``listener(why)`` when a reboot is seen (before the heartbeat listeners hear that
+        heartbeat, when a heartbeat shows it)."""
+        self._reboot_listeners.append(listener)
+
     def _on_heartbeat(self, msg: MavMessage, t: float) -> None:
         if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
             return  # a companion computer or a GCS sharing the component id, not the autopilot
         self.heartbeat_monotonic_s = t
         self.custom_mode = int(msg.custom_mode)
         self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        self.system_status = int(msg.system_status)
+        self.booting = boot_heartbeat(self.custom_mode, self.system_status)
+        if self.booting is None:
+            self._heard_running = True
+        elif self._heard_running:  # booting again after it had run: a restart
+            self._heard_running = False
+            self._rebooted(t, f"its heartbeat says {self.booting}")
         self._changed.set()
         for listener in self._heartbeat_listeners:
             listener()
+
+    def _on_timed(self, msg: MavMessage, t: float) -> None:
+        msg_type, time_boot_ms = msg.get_type(), int(msg.time_boot_ms)
+        last = self._boot_ms.get(msg_type)
+        if last is not None and last - time_boot_ms > REBOOT_TOLERANCE_MS:
+            self._rebooted(t, f"{msg_type} time_boot_ms went back from {last} to {time_boot_ms}")
+            last = None
+        if last is None or time_boot_ms > last:
+            self._boot_ms[msg_type] = time_boot_ms
+
+    def _rebooted(self, t: float, why: str) -> None:
+        self.reboot_monotonic_s, self.reboot_why = t, why
+        self._boot_ms.clear()  # every clock restarted: the others' next times are not a second reboot
+        self._changed.set()
+        for listener in self._reboot_listeners:
+            listener(why)
 
     def _on_sys_status(self, msg: MavMessage, t: float) -> None:
         self.sys_status_monotonic_s = t

@@ -19,6 +19,8 @@ MODE_MANUAL = 0
 MODE_HOLD = 4
 MODE_AUTO = 10
 MODE_GUIDED = 15
+#: The mode Rover reports while it starts up (its heartbeat then says MAV_STATE_CALIBRATING).
+MODE_INITIALISING = 16
 ROVER_MODE_NAMES: dict[int, str] = {
     0: "MANUAL", 1: "ACRO", 3: "STEERING", 4: "HOLD", 5: "LOITER", 6: "FOLLOW", 7: "SIMPLE",
     8: "DOCK", 9: "CIRCLE", 10: "AUTO", 11: "RTL", 12: "SMART_RTL", 15: "GUIDED", 16: "INITIALISING",
@@ -41,6 +43,21 @@ TYPE_MASK_SPEED_AND_YAW_RATE = (
 EKF_REQUIRED_FLAGS = mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_POS_HORIZ_REL
 #: ...and flags that must all be clear.
 EKF_BAD_FLAGS = mavlink.EKF_CONST_POS_MODE | mavlink.EKF_UNINITIALIZED | mavlink.EKF_GPS_GLITCHING
+
+
+#: HEARTBEAT.system_status values an autopilot reports only while it boots.
+BOOT_STATES = {mavlink.MAV_STATE_UNINIT: "UNINIT", mavlink.MAV_STATE_BOOT: "BOOT"}
+
+
+def boot_heartbeat(custom_mode: int, system_status: int) -> str | None:
+    """What in a heartbeat says the autopilot is booting (``"status BOOT"``, ``"mode INITIALISING"``),
+    or None. Measured on ArduPilot Rover SITL: from launch it sends mode INITIALISING with
+    MAV_STATE_CALIBRATING for about 1.3 s, then MANUAL, disarmed, MAV_STATE_ACTIVE."""
+    if system_status in BOOT_STATES:
+        return f"status {BOOT_STATES[system_status]}"
+    if custom_mode == MODE_INITIALISING:
+        return "mode INITIALISING"
+    return None
 
 
 def mode_name(custom_mode: int | None) -> str:

@@ -10,7 +10,9 @@ complete. They assert behaviour (the run ends, where, and how); the figures are 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
+import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -299,9 +301,65 @@ def test_a_pilot_taking_over_by_a_mode_change_ends_the_run_at_once(sitl: Sitl) -
     assert track.modes[-1][1] == MODE_MANUAL, track.modes
 
 
-def test_an_autopilot_restart_mid_run_is_a_failsafe(tmp_path: Path) -> None:
+class Router(threading.Thread):
+    """A TCP relay between the daemon and the autopilot, as a telemetry router (mavlink-router,
+    MAVProxy) or a serial radio is on a rover: the daemon's connection stays up while the autopilot
+    behind it restarts, so a restart reaches the daemon as a fresh boot, not as a closed socket."""
+
+    def __init__(self, upstream_port: int) -> None:
+        super().__init__(daemon=True)
+        self.upstream_port = upstream_port
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.port = int(self.server.getsockname()[1])
+        self.stop_event = threading.Event()
+        self.upstream: socket.socket | None = None
+        self.reconnects = 0
+
+    def _connect_upstream(self) -> socket.socket:
+        while not self.stop_event.is_set():
+            try:
+                return socket.create_connection(("127.0.0.1", self.upstream_port), timeout=0.5)
+            except OSError:
+                time.sleep(0.05)
+        raise ConnectionAbortedError("router stopped")
+
+    def run(self) -> None:
+        with contextlib.suppress(ConnectionAbortedError, OSError):
+            daemon_side, _ = self.server.accept()
+            daemon_side.settimeout(0.05)
+            self.upstream = self._connect_upstream()
+            self.upstream.settimeout(0.05)
+            while not self.stop_event.is_set():
+                for source, sink in ((daemon_side, self.upstream), (self.upstream, daemon_side)):
+                    try:
+                        data = source.recv(65536)
+                    except TimeoutError:
+                        continue
+                    if not data and source is daemon_side:
+                        return
+                    if not data:  # the autopilot went away: reconnect behind the daemon's back
+                        self.upstream.close()
+                        self.upstream = self._connect_upstream()
+                        self.upstream.settimeout(0.05)
+                        self.reconnects += 1
+                        break
+                    with contextlib.suppress(OSError):
+                        sink.sendall(data)
+            daemon_side.close()
+
+    def close(self) -> None:
+        self.stop_event.set()
+        self.server.close()
+        if self.upstream is not None:
+            self.upstream.close()
+        self.join(timeout=2.0)
+
+
+def test_an_autopilot_restart_mid_run_is_a_failsafe_named_as_a_reboot(tmp_path: Path) -> None:
     (tmp_path / "vehicle").mkdir()
     sitl = start_sitl(tmp_path / "vehicle")
+    router = Router(sitl.port(1))
+    router.start()
     try:
         async def restart(watcher: Watcher) -> None:
             await in_guided(watcher)
@@ -309,16 +367,20 @@ def test_an_autopilot_restart_mid_run_is_a_failsafe(tmp_path: Path) -> None:
             sitl.stop()
             await asyncio.to_thread(sitl.start)
 
-        summary, track, _, _, _ = run_guided(sitl, guided_config(sitl), during=restart)
+        config = guided_config(sitl, mavlink={"endpoint": f"tcp:127.0.0.1:{router.port}"})
+        summary, track, _, _, _ = run_guided(sitl, config, during=restart)
         print("after the restart: " + "; ".join(summary.failsafes))
-        # The run ends on a failsafe; the daemon neither re-arms the fresh autopilot nor puts it in
-        # GUIDED. (The fresh autopilot's first heartbeat says MANUAL before any timestamped pose
-        # shows the reboot, so the cause named is a mode change.)
+        assert router.reconnects == 1  # the daemon's own connection stayed up
+        # The run ends on a failsafe named as the reboot (not as a pilot taking over); the daemon
+        # neither re-arms the fresh autopilot nor puts it in GUIDED.
         assert summary.exit_code == 1
-        assert summary.failsafes, summary.ended_by
+        assert len(summary.failsafes) == 1, summary.failsafes
+        assert "autopilot rebooted" in summary.failsafes[0], summary.failsafes
+        assert "took over" not in summary.failsafes[0], summary.failsafes
         restarted_at = max(t for t, mode in track.modes if mode == MODE_GUIDED)
         assert all(mode != MODE_GUIDED for t, mode in track.modes if t > restarted_at), track.modes
     finally:
+        router.close()
         sitl.stop()
 
 
