@@ -94,10 +94,12 @@ def build(tracker: str, path: BenchPath, lag_s: float) -> tuple[Reference, Contr
 
 def run_one(tracker: str, path: BenchPath, lag_s: float, seed: int) -> dict[str, float | int | str | None]:
     reference, controller = build(tracker, path, lag_s)
+    # Only the default predicts the pose over the lag; backstepping is the paper's (12)-(13) as is.
     scenario = Scenario(name=f"{path.name}/{tracker}", reference=reference, controller=controller,
                         limits=ROVER.rover_limits(), plant=realistic_plant(lag_s, seed),
                         initial_pose=path.start, dt_s=DT_S, duration_s=120.0,
-                        goal_tolerance_m=GOAL_TOLERANCE_M, odometry=True)
+                        goal_tolerance_m=GOAL_TOLERANCE_M, odometry=True,
+                        predictor_lag_s=None if tracker == "default" else 0.0)
     result = run_scenario(scenario)
     m = dict(result.metrics)
     goal, rest = reference.goal, result.true_poses[-1]

@@ -29,6 +29,8 @@ from service.tracking.batch import (
     BatchGains,
     BatchLimits,
     BatchPathDistance,
+    BatchPlannedPath,
+    BatchPredictor,
     BoolArray,
     IntArray,
     apply_limits,
@@ -46,6 +48,7 @@ from service.tracking.control import (
 )
 from service.tracking.limits import RoverLimits
 from service.tracking.paths import Reference, reference_path
+from service.tracking.tracker import predictor_lag_of
 from service.tracking.types import Pose2D
 from sim.plant import PlantParams
 from sim.scenario import STOPPED_MPS, STOPPED_RADPS, Scenario
@@ -206,6 +209,9 @@ class BatchRun:
     duration_s: float
     goal_tolerance_m: float
     odometry: bool = False
+    #: The actuator lag the tracker predicts the pose over; None: the tracker's default
+    #: (:func:`service.tracking.tracker.predictor_lag_of`), 0: none.
+    predictor_lag_s: float | None = None
 
 
 @dataclass
@@ -258,6 +264,10 @@ def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], No
     path = reference_path(run.reference)
     distance = BatchPathDistance(path, n) if path is not None else None
     controller = BatchController(run.gains)
+    lag_s = predictor_lag_of(run.reference) if run.predictor_lag_s is None else run.predictor_lag_s
+    predictor = BatchPredictor(lag_s, n) if lag_s > 0.0 else None
+    if predictor is not None and isinstance(reference, BatchPlannedPath):
+        reference.kappa_ahead_s = 0.0  # as PlannedWaypointPath.use_predicted_pose
     limits = run.limits
     start = run.initial_pose
     plant = BatchPlant(run.plant, np.full(n, start.x_m), np.full(n, start.y_m), np.full(n, start.theta_rad), n_steps)
@@ -291,8 +301,10 @@ def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], No
             x, y, theta = odo_x, odo_y, odo_theta
         else:
             x, y, theta = plant.x_m, plant.y_m, plant.theta_rad
-        desired = reference.sample(k, t_s, dt_s, x, y)
-        e_D, e_L, e_theta = local_error(x, y, theta, desired.x_m, desired.y_m, desired.theta_rad)
+        # (3) takes the posture predicted over the actuator's lag (service.tracking.tracker).
+        x_c, y_c, theta_c = (x, y, theta) if predictor is None else predictor.predict(x, y, theta, v_prev, w_prev, dt_s)
+        desired = reference.sample(k, t_s, dt_s, x_c, y_c)
+        e_D, e_L, e_theta = local_error(x_c, y_c, theta_c, desired.x_m, desired.y_m, desired.theta_rad)
         v_c_raw, w_c_raw = controller.step(e_D, e_L, e_theta, desired.v_d, desired.w_d, dt_s)
         v_c, w_c = apply_limits(v_c_raw, w_c_raw, v_prev, w_prev, dt_s, limits)
         bad = ~np.isfinite(v_c + w_c + x + y + theta)
@@ -352,6 +364,8 @@ def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], No
             last_left, last_right = last_left[rows], last_right[rows]
             reference.take(rows)
             controller.take(rows)
+            if predictor is not None:
+                predictor.take(rows)
             plant.take(rows)
             limits = limits.take(rows)
             if distance is not None:
@@ -398,4 +412,5 @@ def batch_run_of(scenario: Scenario, n: int = 1) -> BatchRun:
     return BatchRun(reference=scenario.reference, gains=batch_gains_of(scenario.controller, n),
                     limits=batch_limits_of(scenario.limits, n), plant=BatchPlantParams.of([scenario.plant] * n),
                     initial_pose=scenario.initial_pose, dt_s=scenario.dt_s, duration_s=scenario.duration_s,
-                    goal_tolerance_m=scenario.goal_tolerance_m, odometry=scenario.odometry)
+                    goal_tolerance_m=scenario.goal_tolerance_m, odometry=scenario.odometry,
+                    predictor_lag_s=scenario.predictor_lag_s)

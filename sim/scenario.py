@@ -42,6 +42,9 @@ class Scenario:
     goal_tolerance_m: float
     #: Feed the controller the pose dead-reckoned from the plant's encoders instead of the true pose.
     odometry: bool = False
+    #: The actuator lag the tracker predicts the pose over; None: the tracker's default
+    #: (:func:`service.tracking.tracker.predictor_lag_of`), 0: none.
+    predictor_lag_s: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,7 +61,7 @@ class ScenarioResult:
 def run_scenario(config: Scenario, on_step: Callable[[TrackerStep], None] | None = None) -> ScenarioResult:
     """Run ``config`` to its end; ``on_step`` sees each step as it is made (e.g. a recorder)."""
     reference = config.reference
-    tracker = Tracker(reference, config.controller, config.limits)
+    tracker = Tracker(reference, config.controller, config.limits, config.predictor_lag_s)
     initial = config.initial_pose
     plant = DiffDrivePlant(config.plant, initial)
     R, D_w = config.plant.wheel_radius_m, config.plant.track_width_m

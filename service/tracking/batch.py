@@ -20,6 +20,7 @@ import numpy.typing as npt
 
 from service.tracking.geometry import Polyline
 from service.tracking.paths import PlannedWaypointPath, Reference, Trajectory, WaypointPath
+from service.tracking.predictor import PredictorParams, lagged_twist, predict_pose
 from service.tracking.speed_profile import CornerPiece, Piece
 
 Array = npt.NDArray[np.float64]
@@ -356,6 +357,7 @@ class BatchPlannedPath:
                     raise ValueError("batch planned path: a straight piece with a curvature")
                 self._corner_xy.append(None)
         self.limits = reference.limits
+        self.kappa_ahead_s = reference.kappa_ahead_s
         self.length_m = reference.smooth_length_m
         self._reach_lo, self._reach_hi = self._reach()
         self._block_cache: dict[int, tuple[Array, Array, Array]] = {}
@@ -520,9 +522,30 @@ class BatchPlannedPath:
             self._v_r = target
         else:
             self._v_r = self._v_r + (target - self._v_r) * (1.0 - math.exp(-dt_s / smoothing_s))
-        _, _, _, kappa = self._pose_kappa_at(np.minimum(self.s_d_m + self._v_r * self.limits.actuator_lag_s, length))
+        _, _, _, kappa = self._pose_kappa_at(np.minimum(self.s_d_m + self._v_r * self.kappa_ahead_s, length))
         x, y, th, _ = self._pose_kappa_at(self.s_d_m)
         return BatchDesired(x, y, th, self._v_r, self._v_r * kappa, self.s_d_m >= length)
+
+
+class BatchPredictor:
+    """The pose predictor over the actuator's lag (:mod:`service.tracking.predictor`, as
+    :class:`service.tracking.tracker.Tracker` uses it), its model's twist per candidate."""
+
+    def __init__(self, lag_s: float, n: int) -> None:
+        self.params = PredictorParams.of(lag_s)
+        self.v_mps, self.w_radps = np.zeros(n), np.zeros(n)
+
+    def take(self, rows: IntArray) -> None:
+        self.v_mps, self.w_radps = self.v_mps[rows], self.w_radps[rows]
+
+    def predict(self, x_m: Array, y_m: Array, theta_rad: Array, u_v_mps: Array, u_w_radps: Array,
+                dt_s: float) -> tuple[Array, Array, Array]:
+        p = self.params
+        self.v_mps, self.w_radps = lagged_twist(self.v_mps, self.w_radps, u_v_mps, u_w_radps,
+                                                math.exp(-dt_s / p.lag_s))
+        x, y, theta = predict_pose(x_m, y_m, theta_rad, self.v_mps, self.w_radps, u_v_mps, u_w_radps, p,
+                                   np.cos, np.sin)
+        return x, y, wrap_angle_rad(theta)
 
 
 def _braking_speed(distance_m: Array, v_end_mps: float | Array, accel_mps2: float, lag_s: float) -> Array:

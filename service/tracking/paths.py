@@ -514,7 +514,16 @@ class PlannedWaypointPath(WaypointPath):
         lag_lead_m = 0.2 + limits.max_speed_mps * limits.actuator_lag_s
         self.free_lead_m = free_lead_m if free_lead_m is not None else lag_lead_m
         self.max_lead_m = max_lead_m if max_lead_m is not None else self.free_lead_m + 0.4
+        #: How far ahead in time of the desired point ``kappa`` is taken for ``w_d``: the actuator's
+        #: lag, unless the pose given is already predicted over it (:meth:`use_predicted_pose`).
+        self.kappa_ahead_s = limits.actuator_lag_s
         self.reset()
+
+    def use_predicted_pose(self) -> None:
+        """The pose this reference is given is predicted over the actuator's lag
+        (:mod:`service.tracking.predictor`): ``w_d`` then takes ``kappa`` at the desired point
+        itself, or the turn would be led by the lag twice."""
+        self.kappa_ahead_s = 0.0
 
     def reset(self) -> None:
         super().reset()
@@ -580,8 +589,9 @@ class PlannedWaypointPath(WaypointPath):
         target = (min(self.planned_speed(ahead_m), self.planned_speed(self.s_d_m)) * start_ramp(t_s, self.tau_s)
                   * lead_factor(lead, self.free_lead_m, self.max_lead_m))
         self._v_r = smoothed_speed_mps(self._v_r, target, dt_s, smoothing_s)
-        # w_d = v_r kappa, kappa taken the actuator's lag ahead: the rover turns when the posture does.
-        _, self._kappa = self.smooth_pose_at(min(self.s_d_m + self._v_r * self.limits.actuator_lag_s, length))
+        # w_d = v_r kappa, kappa taken the actuator's lag ahead (unless the pose is predicted over it):
+        # the rover turns when the posture does.
+        _, self._kappa = self.smooth_pose_at(min(self.s_d_m + self._v_r * self.kappa_ahead_s, length))
         pose, _ = self.smooth_pose_at(self.s_d_m)
         finished = self.s_d_m >= length
         return DesiredState(pose, self._v_r, self._v_r * self._kappa, finished, length - self.s_d_m)

@@ -7,23 +7,45 @@ the tracking time, and integrates with the measured time since the last step.
 
 from __future__ import annotations
 
+import math
+
 from service.tracking.baselines import PathFollower
 from service.tracking.control import Controller, local_error
 from service.tracking.geometry import PathTracker
 from service.tracking.kinematics import wheel_speeds_from_twist
 from service.tracking.limits import RoverLimits, apply_limits
-from service.tracking.paths import Reference, reference_path
+from service.tracking.paths import PlannedWaypointPath, Reference, reference_path
+from service.tracking.predictor import PredictorParams, lagged_twist, predict_pose
 from service.tracking.telemetry import TrackerStep
-from service.tracking.types import Pose2D, Twist2D, require_finite
+from service.tracking.types import Pose2D, Twist2D, require_finite, wrap_angle_rad
+
+
+def predictor_lag_of(reference: Reference) -> float:
+    """The actuator lag the pose fed to (3) is predicted over by default: the one a planned waypoint
+    path was planned with (``rover.actuator_lag_s``); none for the other references (the paper's
+    own, and trajectories)."""
+    return reference.limits.actuator_lag_s if isinstance(reference, PlannedWaypointPath) else 0.0
 
 
 class Tracker:
-    def __init__(self, reference: Reference, controller: Controller, limits: RoverLimits) -> None:
+    def __init__(self, reference: Reference, controller: Controller, limits: RoverLimits,
+                 predictor_lag_s: float | None = None) -> None:
+        """``predictor_lag_s``: the actuator lag to predict the pose over
+        (:mod:`service.tracking.predictor`); None takes :func:`predictor_lag_of`, 0 predicts nothing.
+        The baselines that follow the path's geometry themselves are given the measured pose."""
         self.reference = reference
         self.controller = controller
         self.limits = limits
         self.last_command = Twist2D(0.0, 0.0)
         self._last_t_s: float | None = None
+        lag_s = predictor_lag_of(reference) if predictor_lag_s is None else predictor_lag_s
+        if isinstance(controller, PathFollower):
+            lag_s = 0.0
+        self.predictor: PredictorParams | None = PredictorParams.of(lag_s) if lag_s > 0.0 else None
+        if self.predictor is not None and isinstance(reference, PlannedWaypointPath):
+            reference.use_predicted_pose()
+        #: The predictor's model of the rover's twist: the commands sent, through the actuator's lag.
+        self._v_model_mps = self._w_model_radps = 0.0
         path = reference_path(reference)
         #: The rover's closest point on the path itself, for the cross-track error against it.
         self.path: PathTracker | None = PathTracker(path) if path is not None else None
@@ -44,8 +66,10 @@ class Tracker:
         dt_s = 0.0 if self._last_t_s is None else t_s - self._last_t_s
         if dt_s < 0.0:
             raise ValueError(f"tracker step: time went back by {-dt_s:.6f} s")
-        desired = self.reference.sample(t_s, pose)
-        e = local_error(pose, desired.pose)
+        # (3) takes the posture the rover will have when this command takes effect.
+        control_pose = self._predicted(pose, dt_s) if self.predictor is not None else pose
+        desired = self.reference.sample(t_s, control_pose)
+        e = local_error(control_pose, desired.pose)
         if isinstance(self.controller, PathFollower):
             out = self.controller.follow(pose, self.last_command, dt_s)
         else:
@@ -72,3 +96,15 @@ class Tracker:
             controller=self.controller.name,
             path_cross_track_m=cross_track_m, corner_outside_m=corner_outside_m,
         )
+
+    def _predicted(self, pose: Pose2D, dt_s: float) -> Pose2D:
+        """The measured pose carried over the actuator's lag by the commands sent
+        (:func:`service.tracking.predictor.predict_pose`)."""
+        p = self.predictor
+        assert p is not None
+        u = self.last_command
+        self._v_model_mps, self._w_model_radps = lagged_twist(self._v_model_mps, self._w_model_radps, u.v_mps,
+                                                              u.w_radps, math.exp(-dt_s / p.lag_s))
+        x, y, theta = predict_pose(pose.x_m, pose.y_m, pose.theta_rad, self._v_model_mps, self._w_model_radps,
+                                   u.v_mps, u.w_radps, p, math.cos, math.sin)
+        return Pose2D(x, y, wrap_angle_rad(theta))
