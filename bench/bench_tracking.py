@@ -5,9 +5,11 @@ Prints one table. Rows: each path x each tracker, on the realistic skid-steer pl
 encoders), then again with a 0.4 s actuator lag. Trackers:
 
 - default:      the daemon's default, (27)-(30) with its tuned gains on the planned reference
-                (service/tracking/speed_profile.py), told the rover's actuator lag;
+                (service/tracking/speed_profile.py), told the rover's actuator lag, the pose predicted
+                over it (service/tracking/predictor.py);
 - paper-exact:  (27)-(30) with the paper's gains on the reference of section V exactly;
-- backstepping: (12)-(13) (c1=10, c2=c3=2) on the planned reference, saturated by the limits;
+- backstepping: (12)-(13) (c1=10, c2=c3=2) on the planned reference, saturated by the limits, fed
+                the measured pose (as the paper's baseline);
 - pure-pursuit: Nav2's Regulated Pure Pursuit (its defaults, at the path's cruise speed);
 - stanley:      the Stanley controller as in PythonRobotics (k=0.5, a 0.5 m front point).
 
@@ -28,7 +30,7 @@ import argparse
 import math
 from dataclasses import dataclass
 
-from service.config import ControllerConfig, DaemonConfig, RoverConfig
+from service.config import ControllerConfig, DaemonConfig, RoverConfig, WaypointReference
 from service.tracking.control import Controller
 from service.tracking.paths import PlannedWaypointPath, Reference, WaypointPath
 from service.tracking.speed_profile import ProfileLimits
@@ -41,7 +43,7 @@ DT_S = 0.01
 V0_MPS = 1.0
 GOAL_TOLERANCE_M = 0.05
 #: The daemon's default corner tolerance of the planned profile.
-CORNER_TOLERANCE_M = 0.05
+CORNER_TOLERANCE_M = WaypointReference.model_fields["corner_tolerance_m"].default
 ROVER = RoverConfig.model_validate({
     "wheel_radius_m": 0.1, "track_width_m": 0.5,
     "limits": {"max_speed_mps": 1.2, "max_turn_rate_radps": 2.5, "max_wheel_speed_mps": 1.5,
@@ -67,9 +69,18 @@ class BenchPath:
 CORNER_PATHS = {"demo-loop", "paper-discrete", "zigzag-90-135"}
 
 
+#: Paths no target names and nothing was tuned on: a check that what holds on the others holds here.
+UNNAMED_PATHS = [
+    BenchPath("hairpin-150", [(0.0, 0.0), (5.0, 0.0), (0.67, 2.5)], Pose2D(0.0, 0.0, 0.0), True),
+    BenchPath("steps-0.8m", [(0.0, 0.0), (0.8, 0.0), (0.8, 0.8), (1.6, 0.8), (1.6, 1.6), (2.4, 1.6), (2.4, 2.4),
+                             (5.0, 2.4)], Pose2D(0.0, 0.0, 0.0), True),
+]
+
+
 def bench_paths() -> list[BenchPath]:
-    """The tuner's benchmark set (service.tune), one definition for both."""
-    return [BenchPath(path.name, path.points, path.start, path.name in CORNER_PATHS) for path in benchmark_paths()]
+    """The tuner's benchmark set (service.tune), one definition for both, and :data:`UNNAMED_PATHS`."""
+    return ([BenchPath(path.name, path.points, path.start, path.name in CORNER_PATHS) for path in benchmark_paths()]
+            + UNNAMED_PATHS)
 
 
 TRACKERS = ["default", "paper-exact", "backstepping", "pure-pursuit", "stanley"]
@@ -139,11 +150,13 @@ def main() -> None:
                 print(f"{plant_name:<10} {path.name:<15} {tracker:<13}"
                       + "".join(" " + cell(m[key], w, d) for _, key, w, d in COLUMNS))
             if path.has_corners:
+                unnamed = "" if path.name in CORNER_PATHS else " (no target)"
                 best = min(TRACKERS, key=lambda t: float(rows[t]["path_cross_track_max_m"] or math.inf))
                 jerk = float(rows["default"]["peak_jerk_mps3"] or 0.0)
                 ratio = float(rows["backstepping"]["peak_jerk_mps3"] or 0.0) / jerk if jerk > 0 else math.inf
                 verdicts.append(f"{plant_name:<10} {path.name:<15} lowest cross-track max: {best:<13} "
-                                f"backstepping/default peak jerk = {ratio:6.1f}x")
+                                f"backstepping/default peak jerk = {ratio:6.1f}x, default's sign changes "
+                                f"{rows['default']['corner_sign_changes_max']}{unnamed}")
         print()
     print("\n".join(verdicts))
 

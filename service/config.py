@@ -201,7 +201,7 @@ class WaypointReference(Model):
     tau2_m: NonNegativeFloat = Field(0.5, description="Stop ramp constant (m): v_r = v0 (1 - exp(-s/tau2)). "
                                      "Paper profile only (the planned one brakes by the rover's limits and lag).")
     profile: WaypointProfile = Field("planned", description=PROFILE_DOC)
-    corner_tolerance_m: PositiveFloat = Field(0.05, description=CORNER_TOLERANCE_DOC)
+    corner_tolerance_m: PositiveFloat = Field(0.04, description=CORNER_TOLERANCE_DOC)
 
     @model_validator(mode="after")
     def _one_source(self) -> WaypointReference:
@@ -602,7 +602,7 @@ class MissionReference(Model):
     tau2_m: NonNegativeFloat = Field(0.5, description="Stop ramp constant (m).")
     start_from_robot: bool = Field(True, description="Start the polyline at the rover's position.")
     profile: WaypointProfile = Field("planned", description=PROFILE_DOC)
-    corner_tolerance_m: PositiveFloat = Field(0.05, description=CORNER_TOLERANCE_DOC)
+    corner_tolerance_m: PositiveFloat = Field(0.04, description=CORNER_TOLERANCE_DOC)
 
 
 DaemonPathConfig = Annotated[TrajectoryReference | WaypointReference | MissionReference, Field(discriminator="kind")]

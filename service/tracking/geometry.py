@@ -116,13 +116,25 @@ class PathTracker:
     """The rover's closest point on a polyline followed step by step (a window of arc length
     about the last one, after a first global search), and the figures of how it keeps to it:
     the signed cross-track error, and the overshoot past each corner (how far outside the
-    turn the rover gets while its closest point is within ``corner_zone_m`` of the corner)."""
+    turn the rover gets while its closest point is within ``corner_zone_m`` of the corner).
+    A corner's zone reaches at most :data:`ZONE_SHARE` of the way to the next corner on either
+    side, so that two corners' zones never meet: what happens about each is told apart."""
+
+    #: The share of the way to a neighbouring corner that a corner's zone may take.
+    ZONE_SHARE = 0.45
 
     def __init__(self, path: Polyline, window_m: float = 3.0, corner_zone_m: float = 1.5) -> None:
         self.path = path
         self.window_m = window_m
         self.corner_zone_m = corner_zone_m
         self.corners = path.corners()
+        #: Per corner, its zone ``(s_from, s_to)`` in arc length.
+        self.zones: list[tuple[float, float]] = []
+        for index, corner in enumerate(self.corners):
+            before = corner.s_m - self.corners[index - 1].s_m if index > 0 else math.inf
+            after = self.corners[index + 1].s_m - corner.s_m if index + 1 < len(self.corners) else math.inf
+            self.zones.append((corner.s_m - min(corner_zone_m, self.ZONE_SHARE * before),
+                               corner.s_m + min(corner_zone_m, self.ZONE_SHARE * after)))
         self.s_m: float | None = None
 
     def project(self, x_m: float, y_m: float) -> Projection:
@@ -132,8 +144,8 @@ class PathTracker:
 
     def corner_overshoot_m(self, projection: Projection) -> tuple[int, float] | None:
         """``(corner index, distance outside its turn)`` when the closest point is near a corner."""
-        for index, corner in enumerate(self.corners):
-            if abs(projection.s_m - corner.s_m) <= self.corner_zone_m:
+        for index, (corner, (s_from, s_to)) in enumerate(zip(self.corners, self.zones, strict=True)):
+            if s_from <= projection.s_m <= s_to:
                 outside = -math.copysign(1.0, corner.turn_rad) * projection.distance_m
                 return index, max(outside, 0.0)
         return None
