@@ -32,7 +32,10 @@ class LocalError:
 
 def local_error(current: Pose2D, desired: Pose2D) -> LocalError:
     """Equation (3): rotate the global error ``[x_d - x_c, y_d - y_c]`` into the
-    robot's frame; the heading error is wrapped into [-pi, pi)."""
+    robot's frame; the heading error is wrapped into [-pi, pi).
+
+    (Extension: on a planned waypoint path the tracker gives ``current`` as the posture
+    predicted over the rover's actuator lag, :mod:`service.tracking.predictor`.)"""
     require_finite("local_error (3)", "x_c y_c theta_c x_d y_d theta_d",
                    current.x_m, current.y_m, current.theta_rad, desired.x_m, desired.y_m, desired.theta_rad)
     e_x = desired.x_m - current.x_m
