@@ -31,8 +31,8 @@ from service.tracking.geometry import Polyline
 from service.tracking.speed_profile import (
     CornerPiece,
     ProfileLimits,
-    corner_speed_mps,
     lead_factor,
+    piece_speed_cap_mps,
     planned_speed_mps,
     smoothed_pieces,
     smoothed_speed_mps,
@@ -509,7 +509,7 @@ class PlannedWaypointPath(WaypointPath):
         self.polyline = Polyline(self.points)
         self.pieces = smoothed_pieces(self.polyline, limits)
         self.smooth_length_m = self.pieces[-1].s_end_m
-        self.caps_mps = [corner_speed_mps(p.kappa_radpm, limits) for p in self.pieces]
+        self.caps_mps = [piece_speed_cap_mps(p, limits) for p in self.pieces]
         # A rover that lags by T trails its desired point by about v0 T at cruise: that much is free.
         lag_lead_m = 0.2 + limits.max_speed_mps * limits.actuator_lag_s
         self.free_lead_m = free_lead_m if free_lead_m is not None else lag_lead_m

@@ -29,6 +29,7 @@ own, so the controller keeps room for its corrections.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -205,6 +206,25 @@ def corner_speed_mps(kappa_peak: float, limits: ProfileLimits) -> float:
     """The speed through a corner of peak curvature ``kappa``: :func:`turn_speed_limit_mps`
     without the ramp-up term (the transitions give the turn rate its time)."""
     return turn_speed_limit_mps(kappa_peak, limits, ramp=False)
+
+
+def ramp_speed_limit_mps(piece: CornerPiece, limits: ProfileLimits) -> float:
+    """The speed at which the turn rate ``w = v kappa`` of a corner's curve rises and falls no faster
+    than the planned angular acceleration: ``dw/dt = v^2 dkappa/ds <= alpha``, so
+    ``v <= sqrt(alpha / max |dkappa/ds|)``. For a corner whose ramps have the length
+    :func:`transition_length_m` asks, this is the speed they were made for; a small turn has
+    shorter ramps (the curvature turns back before its peak would need them), and a slower speed."""
+    if math.isinf(limits.max_ang_accel_radps2):
+        return math.inf
+    steepest = max(abs(b - a) for a, b in itertools.pairwise(piece.kappas)) / piece.ds_m
+    return math.sqrt(limits.max_ang_accel_radps2 / steepest) if steepest > 0.0 else math.inf
+
+
+def piece_speed_cap_mps(piece: Piece | CornerPiece, limits: ProfileLimits) -> float:
+    """The fastest along a piece: :func:`corner_speed_mps` of its peak curvature, and for a
+    corner's curve also :func:`ramp_speed_limit_mps`."""
+    cap = corner_speed_mps(piece.kappa_radpm, limits)
+    return min(cap, ramp_speed_limit_mps(piece, limits)) if isinstance(piece, CornerPiece) else cap
 
 
 def transition_length_m(kappa_peak: float, speed_mps: float, limits: ProfileLimits) -> float:

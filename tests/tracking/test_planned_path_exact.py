@@ -9,7 +9,7 @@ import pytest
 
 from service.tracking.geometry import Polyline
 from service.tracking.paths import Line, PlannedWaypointPath, TimeWarp, Trajectory, WaypointPath, reference_path
-from service.tracking.speed_profile import CornerPiece, ProfileLimits, corner_speed_mps
+from service.tracking.speed_profile import CornerPiece, ProfileLimits, corner_speed_mps, ramp_speed_limit_mps
 from service.tracking.types import Pose2D
 
 #: Speed 1, 0.5 m/s^2, a 0.1 s lag, 0.2 s smoothing; turn limits generous.
@@ -114,7 +114,11 @@ def test_a_corner_turns_the_desired_point_with_w_equal_v_kappa() -> None:
     assert [type(p).__name__ for p in path.pieces] == ["Piece", "CornerPiece", "Piece"]
     corner = path.pieces[1]
     assert isinstance(corner, CornerPiece)
-    assert path.caps_mps[1] == pytest.approx(corner_speed_mps(corner.kappa_radpm, LIMITS))
+    # A sharp corner at a low angular acceleration: its curve's ramps are short (the curvature turns
+    # back before its peak would need longer ones), so the ramps, not the peak, set its speed.
+    assert path.caps_mps[1] == ramp_speed_limit_mps(corner, LIMITS) < corner_speed_mps(corner.kappa_radpm, LIMITS)
+    steepest = max(abs(b - a) for a, b in zip(corner.kappas, corner.kappas[1:], strict=False)) / corner.ds_m
+    assert path.caps_mps[1] ** 2 * steepest == pytest.approx(LIMITS.max_ang_accel_radps2)
     assert path.caps_mps[0] == path.caps_mps[2] == 1.0
     # The posture on the corner's curve and its curvature there.
     middle = corner.s_start_m + 0.5 * corner.length_m
