@@ -6,8 +6,11 @@ rover:
   track_width_m: 0.5
   limits: {max_speed_mps: 1.5, max_turn_rate_radps: 1.5, max_wheel_speed_mps: 2.0, max_accel_mps2: 1.0,
            max_ang_accel_radps2: 2.0}
-  # ArduPilot's speed and turn-rate controllers follow a guided target with about this lag.
-  actuator_lag_s: 0.25
+  # ArduPilot's turn-rate controller follows a guided target with about this lag (measured on Rover
+  # SITL, skid-steer: a 0.5 rad/s yaw-rate step is at 10 % after 0.14 s and at 90 % after 0.28 s, a
+  # dead time of about 0.13 s and a 0.065 s rise: a mean delay of 0.2 s; a speed step starts after
+  # about 0.2 s and then ramps at its acceleration limit). The pose is predicted over it.
+  actuator_lag_s: 0.2
 control:
   rate_hz: 20   # the autopilot streams pose at up to 40 Hz
   # Tuned for this rover by `neurotrack tune --config config/ardupilot-guided.yaml` (2000 candidates,
