@@ -231,9 +231,10 @@ def build_reference(config: TrajectoryReference | WaypointReference, base_dir: P
     return Trajectory(config.curve(base_dir), config.warp())
 
 
-#: The planned profile fits an arc at every corner (tens of milliseconds each): more points than this
-#: would hold start-up for longer than about 15 s, and are refused with this number named.
-PLANNED_PROFILE_MAX_POINTS = 500
+#: The planned profile fits a curve at every corner (about 2 ms each here; a control step then costs
+#: the same whatever the path's length): more points than this would hold start-up for longer than
+#: about 10-15 s, and are refused with this number named.
+PLANNED_PROFILE_MAX_POINTS = 5000
 
 
 def build_waypoint_path(points: list[tuple[float, float]], config: WaypointReference | MissionReference,
@@ -242,7 +243,7 @@ def build_waypoint_path(points: list[tuple[float, float]], config: WaypointRefer
     if config.profile == "paper":
         return WaypointPath(points, config.v0_mps, config.tau_s, config.tau2_m)
     if len(points) > PLANNED_PROFILE_MAX_POINTS:
-        raise ValueError(f"profile 'planned' plans every corner (about 30 ms a corner here): at most "
+        raise ValueError(f"profile 'planned' plans every corner (about 2 ms a corner here): at most "
                          f"{PLANNED_PROFILE_MAX_POINTS} points, got {len(points)}; thin the path or use "
                          "profile 'paper' (built in linear time)")
     rover = rover or RoverConfig()

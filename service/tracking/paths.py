@@ -31,6 +31,7 @@ from service.tracking.geometry import Polyline
 from service.tracking.speed_profile import (
     CornerPiece,
     ProfileLimits,
+    influence_m,
     lead_factor,
     piece_speed_cap_mps,
     planned_speed_mps,
@@ -510,6 +511,11 @@ class PlannedWaypointPath(WaypointPath):
         self.pieces = smoothed_pieces(self.polyline, limits)
         self.smooth_length_m = self.pieces[-1].s_end_m
         self.caps_mps = [piece_speed_cap_mps(p, limits) for p in self.pieces]
+        # planned_speed looks only at the pieces that can lower the speed at s: those within the
+        # largest influence of any (a millimetre more, far above rounding), found by bisection.
+        self._piece_starts_m = [p.s_start_m for p in self.pieces]
+        self._piece_ends_m = [p.s_end_m for p in self.pieces]
+        self._reach_m = max(influence_m(cap, limits) for cap in self.caps_mps) + 1e-3
         # A rover that lags by T trails its desired point by about v0 T at cruise: that much is free.
         lag_lead_m = 0.2 + limits.max_speed_mps * limits.actuator_lag_s
         self.free_lead_m = free_lead_m if free_lead_m is not None else lag_lead_m
@@ -563,7 +569,11 @@ class PlannedWaypointPath(WaypointPath):
         self.s_robot_m, self._robot_piece = max(best_s, self.s_robot_m), best_index
 
     def planned_speed(self, s_m: float) -> float:
-        return planned_speed_mps(s_m, self.pieces, self.caps_mps, self.smooth_length_m, self.limits)
+        """:func:`planned_speed_mps` at ``s_m``: over the pieces within reach of it, whose minimum is
+        that over all of them (the others' curves are above the top speed, the own piece's cap not)."""
+        lo = bisect.bisect_left(self._piece_ends_m, s_m - self._reach_m)
+        hi = bisect.bisect_right(self._piece_starts_m, s_m + self._reach_m)
+        return planned_speed_mps(s_m, self.pieces[lo:hi], self.caps_mps[lo:hi], self.smooth_length_m, self.limits)
 
     def remaining_from(self, robot: Pose2D) -> WaypointPath:
         rest = super().remaining_from(robot)

@@ -34,6 +34,9 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
+import numpy.typing as npt
+
 from service.tracking.geometry import Polyline
 from service.tracking.limits import RoverLimits
 from service.tracking.types import wrap_angle_rad
@@ -171,25 +174,40 @@ def corner_curvature(s_m: float, kappa_peak: float, transition_m: float, arc_m: 
     return kappa_peak * max(1.0 - (s_m - transition_m - arc_m) / transition_m, 0.0) if transition_m > 0.0 else 0.0
 
 
-def integrate_corner(turn_rad: float, kappa_peak: float, transition_m: float,
-                     samples: int) -> tuple[list[float], list[float], list[float], list[float], float]:
-    """The corner's curve from its entry (origin, heading 0): ``xs, ys, thetas, kappas`` every
-    ``ds``, and ``ds``. The ramps each turn by ``kappa transition / 2``, the arc by the rest."""
+def _corner_curve(turn_rad: float, kappa_peak: float, transition_m: float,
+                  samples: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64],
+                                         npt.NDArray[np.float64], float]:
+    """:func:`integrate_corner` over numpy arrays: the same sums, in the same order."""
     turn = abs(turn_rad)
     transition_m = min(transition_m, turn / kappa_peak)
     arc_m = turn / kappa_peak - transition_m
-    length_m = 2.0 * transition_m + arc_m
-    ds = length_m / samples
+    ds = (2.0 * transition_m + arc_m) / samples
     sign = 1.0 if turn_rad > 0.0 else -1.0
-    xs, ys, thetas, kappas = [0.0], [0.0], [0.0], [0.0]
-    for k in range(1, samples + 1):
-        k_mid = sign * corner_curvature((k - 0.5) * ds, kappa_peak, transition_m, arc_m)
-        theta_mid = thetas[-1] + 0.5 * k_mid * ds
-        xs.append(xs[-1] + ds * math.cos(theta_mid))
-        ys.append(ys[-1] + ds * math.sin(theta_mid))
-        thetas.append(thetas[-1] + k_mid * ds)
-        kappas.append(sign * corner_curvature(k * ds, kappa_peak, transition_m, arc_m))
+
+    def curvature(s_m: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:  # corner_curvature, elementwise
+        if transition_m <= 0.0:
+            return np.where(s_m <= arc_m, kappa_peak, 0.0)
+        down = kappa_peak * np.maximum(1.0 - (s_m - transition_m - arc_m) / transition_m, 0.0)
+        return np.where(s_m < transition_m, kappa_peak * s_m / transition_m,
+                        np.where(s_m <= transition_m + arc_m, kappa_peak, down))
+
+    k = np.arange(1, samples + 1, dtype=np.float64)
+    k_mid = sign * curvature((k - 0.5) * ds)
+    thetas = np.concatenate(([0.0], np.cumsum(k_mid * ds)))
+    theta_mid = thetas[:-1] + 0.5 * k_mid * ds
+    xs = np.concatenate(([0.0], np.cumsum(ds * np.cos(theta_mid))))
+    ys = np.concatenate(([0.0], np.cumsum(ds * np.sin(theta_mid))))
+    kappas = np.concatenate(([0.0], sign * curvature(k * ds)))
     return xs, ys, thetas, kappas, ds
+
+
+def integrate_corner(turn_rad: float, kappa_peak: float, transition_m: float,
+                     samples: int) -> tuple[list[float], list[float], list[float], list[float], float]:
+    """The corner's curve from its entry (origin, heading 0): ``xs, ys, thetas, kappas`` every
+    ``ds``, and ``ds``. The ramps each turn by ``kappa transition / 2``, the arc by the rest; the
+    heading is summed step by step, the position at each step's mid-heading."""
+    xs, ys, thetas, kappas, ds = _corner_curve(turn_rad, kappa_peak, transition_m, samples)
+    return xs.tolist(), ys.tolist(), thetas.tolist(), kappas.tolist(), ds
 
 
 def corner_fit(turn_rad: float, xs: list[float], ys: list[float]) -> tuple[float, float]:
@@ -200,6 +218,14 @@ def corner_fit(turn_rad: float, xs: list[float], ys: list[float]) -> tuple[float
     vx = ex - ey / math.tan(turn_rad)
     deviation = min(math.hypot(x - vx, y) for x, y in zip(xs, ys, strict=True))
     return vx, deviation
+
+
+def corner_fit_of(turn_rad: float, kappa_peak: float, transition_m: float, samples: int) -> tuple[float, float]:
+    """:func:`corner_fit` of :func:`integrate_corner`'s curve, on its arrays (a corner's search
+    evaluates dozens of curves: in pure Python that cost about 5 ms a corner)."""
+    xs, ys, _, _, _ = _corner_curve(turn_rad, kappa_peak, transition_m, samples)
+    vx = float(xs[-1] - ys[-1] / math.tan(turn_rad))
+    return vx, float(np.min(np.hypot(xs - vx, ys)))
 
 
 def corner_speed_mps(kappa_peak: float, limits: ProfileLimits) -> float:
@@ -252,7 +278,9 @@ def corner_piece(turn_rad: float, room_m: float, limits: ProfileLimits) -> tuple
     lo, hi = math.log(abs(turn_rad) / (4.0 * max(room_m, 1e-3))), math.log(1e3)
     for _ in range(40):
         mid = 0.5 * (lo + hi)
-        T, deviation, _, _ = fit(math.exp(mid), 200)
+        kappa = math.exp(mid)
+        T, deviation = corner_fit_of(turn_rad, kappa, transition_length_m(kappa, corner_speed_mps(kappa, limits),
+                                                                           limits), 200)
         if deviation <= limits.corner_tolerance_m and room_m >= T:
             hi = mid
         else:
@@ -366,6 +394,17 @@ def planned_speed_mps(s_m: float, pieces: Sequence[PathPiece], caps_mps: Sequenc
         else:
             speed = min(speed, braking_speed_mps(piece.s_start_m - s_m, cap, a, lag))
     return max(speed, 0.0)
+
+
+def influence_m(cap_mps: float, limits: ProfileLimits) -> float:
+    """How far from a piece of speed cap ``cap`` the planned speed can still be below the top speed
+    because of it: before it, the braking distance from the top speed down to ``cap``
+    (:func:`braking_speed_mps`); after it, the distance to accelerate back (shorter). Beyond this a
+    piece's curve is above the top speed and cannot lower the minimum of
+    :func:`planned_speed_mps`, so only the pieces within it need to be looked at."""
+    v_max, a = limits.max_speed_mps, limits.max_accel_mps2
+    excess = max(v_max - cap_mps, 0.0)
+    return excess * limits.actuator_lag_s + (0.0 if math.isinf(a) else (v_max * v_max - cap_mps * cap_mps) / (2.0 * a))
 
 
 def smoothed_speed_mps(previous_mps: float, target_mps: float, dt_s: float, smoothing_s: float) -> float:
