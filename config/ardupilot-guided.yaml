@@ -9,7 +9,8 @@ rover:
   # ArduPilot's turn-rate controller follows a guided target with about this lag (measured on Rover
   # SITL, skid-steer: a 0.5 rad/s yaw-rate step is at 10 % after 0.14 s and at 90 % after 0.28 s, a
   # dead time of about 0.13 s and a 0.065 s rise: a mean delay of 0.2 s; a speed step starts after
-  # about 0.2 s and then ramps at its acceleration limit). The pose is predicted over it.
+  # about 0.2 s and then ramps at its acceleration limit; `python bench/sitl_step_response.py`).
+  # The pose is predicted over it.
   actuator_lag_s: 0.2
 control:
   rate_hz: 20   # the autopilot streams pose at up to 40 Hz
