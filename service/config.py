@@ -334,6 +334,11 @@ class RoverConfig(Model):
         0.0, description="How long the rover's speed takes to follow a command (first-order time constant, s). "
         "The planned waypoint profile brakes this much earlier for corners and the stop; too small: the rover "
         "runs wide at corners and past the goal; too large: it slows early.")
+    min_turn_radius_m: NonNegativeFloat = Field(
+        0.0, description="The tightest turn the rover can make, m (a car's steering limit; 0: it turns on the spot, "
+        "as a differential drive does). Commands keep |w| <= |v| / radius, and the planned waypoint profile "
+        "rounds corners no tighter than 1.25 x it (farther from the corner than corner_tolerance_m if need be). "
+        "Too small: the rover cannot follow the corners it is given and runs wide.")
 
     def rover_limits(self) -> RoverLimits:
         lim = self.limits
@@ -341,7 +346,8 @@ class RoverConfig(Model):
             max_speed_mps=lim.max_speed_mps, max_turn_rate_radps=lim.max_turn_rate_radps,
             max_wheel_speed_radps=lim.max_wheel_speed_mps / self.wheel_radius_m,
             max_accel_mps2=lim.max_accel_mps2, max_ang_accel_radps2=lim.max_ang_accel_radps2,
-            wheel_radius_m=self.wheel_radius_m, track_width_m=self.track_width_m)
+            wheel_radius_m=self.wheel_radius_m, track_width_m=self.track_width_m,
+            min_turn_radius_m=self.min_turn_radius_m)
 
 
 class PlantConfig(Model):

@@ -170,7 +170,8 @@ class Rover:
         ones = np.ones(n)
         return BatchLimits(lim.max_speed_mps * ones, lim.max_turn_rate_radps * ones,
                            lim.max_wheel_speed_radps * ones, lim.max_accel_mps2 * ones,
-                           lim.max_ang_accel_radps2 * ones, lim.wheel_radius_m, lim.track_width_m)
+                           lim.max_ang_accel_radps2 * ones, lim.wheel_radius_m, lim.track_width_m,
+                           lim.min_turn_radius_m)
 
     def reference(self, path: TunePath, corner_tolerance_m: float) -> WaypointPath:
         if self.profile == "paper":

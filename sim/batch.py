@@ -403,7 +403,8 @@ def batch_limits_of(limits: RoverLimits, n: int = 1) -> BatchLimits:
     ones = np.ones(n)
     return BatchLimits(limits.max_speed_mps * ones, limits.max_turn_rate_radps * ones,
                        limits.max_wheel_speed_radps * ones, limits.max_accel_mps2 * ones,
-                       limits.max_ang_accel_radps2 * ones, limits.wheel_radius_m, limits.track_width_m)
+                       limits.max_ang_accel_radps2 * ones, limits.wheel_radius_m, limits.track_width_m,
+                       limits.min_turn_radius_m)
 
 
 def batch_run_of(scenario: Scenario, n: int = 1) -> BatchRun:

@@ -158,17 +158,22 @@ class BatchLimits:
     max_ang_accel_radps2: Array
     wheel_radius_m: float
     track_width_m: float
+    min_turn_radius_m: float = 0.0
 
     def take(self, rows: IntArray) -> BatchLimits:
         return BatchLimits(self.max_speed_mps[rows], self.max_turn_rate_radps[rows],
                            self.max_wheel_speed_radps[rows], self.max_accel_mps2[rows],
-                           self.max_ang_accel_radps2[rows], self.wheel_radius_m, self.track_width_m)
+                           self.max_ang_accel_radps2[rows], self.wheel_radius_m, self.track_width_m,
+                           self.min_turn_radius_m)
 
 
 def apply_limits(v_c: Array, w_c: Array, v_prev: Array, w_prev: Array, dt_s: float,
                  limits: BatchLimits) -> tuple[Array, Array]:
     """:func:`service.tracking.limits.apply_limits` per candidate: saturate the speeds by one factor
     (the curvature kept), then move from the previous command no faster than the accelerations."""
+    if limits.min_turn_radius_m > 0.0:  # the curvature's own limit first, as the scalar one
+        radius = limits.min_turn_radius_m
+        w_c = np.where(np.abs(w_c) * radius > np.abs(v_c), np.copysign(np.abs(v_c) / radius, w_c), w_c)
     abs_v, abs_w = np.abs(v_c), np.abs(w_c)
     scale = np.where(abs_v > limits.max_speed_mps, np.minimum(1.0, limits.max_speed_mps / abs_v), 1.0)
     scale = np.where(abs_w > limits.max_turn_rate_radps,

@@ -33,6 +33,9 @@ class RoverLimits:
     #: Needed to turn (v, w) into wheel speeds (25)-(26).
     wheel_radius_m: float = 0.1
     track_width_m: float = 0.5
+    #: The tightest turn the rover can make (a car's steering limit): ``|w| <= |v| / radius``;
+    #: 0 for none (a differential drive turns on the spot).
+    min_turn_radius_m: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("max_speed_mps", "max_turn_rate_radps", "max_wheel_speed_radps", "max_accel_mps2",
@@ -40,6 +43,8 @@ class RoverLimits:
             value = getattr(self, name)
             if math.isnan(value) or value <= 0.0:
                 raise ValueError(f"RoverLimits.{name} must be > 0, got {value!r}")
+        if not (math.isfinite(self.min_turn_radius_m) and self.min_turn_radius_m >= 0.0):
+            raise ValueError(f"RoverLimits.min_turn_radius_m must be >= 0 and finite, got {self.min_turn_radius_m!r}")
 
 
 @dataclass(slots=True)
@@ -51,8 +56,12 @@ class LimitedCommand:
 
 def saturate_speed(v_mps: float, w_radps: float, limits: RoverLimits) -> tuple[float, float, tuple[str, ...]]:
     """Scale ``(v, w)`` by one factor so that the speed, turn-rate and wheel-speed
-    limits all hold; the curvature is kept."""
+    limits all hold; the curvature is kept. First, on a rover with a minimum turning radius,
+    ``w`` is cut to ``|v| / radius`` (the one limit that changes the curvature: it is the curvature's)."""
     acted: list[str] = []
+    if limits.min_turn_radius_m > 0.0 and abs(w_radps) * limits.min_turn_radius_m > abs(v_mps):
+        w_radps = math.copysign(abs(v_mps) / limits.min_turn_radius_m, w_radps)
+        acted.append("min_turn_radius")
     scale = 1.0
     if abs(v_mps) > limits.max_speed_mps:
         scale = min(scale, limits.max_speed_mps / abs(v_mps))

@@ -61,11 +61,15 @@ class ProfileLimits:
     #: the desired acceleration and turn rate have no steps (a bounded jerk); they are taken
     #: this much time ahead along the path, so the lag does not delay them.
     speed_smoothing_s: float = 0.2
+    #: The largest curvature a corner's curve may have (a car's steering limit), 1/m; inf for none.
+    max_curvature_radpm: float = math.inf
 
     @staticmethod
     def from_rover(limits: RoverLimits, v0_mps: float, actuator_lag_s: float, corner_tolerance_m: float,
                    margin: float = 0.8) -> ProfileLimits:
-        """The rover's limits times ``margin`` (speed also capped at the cruise speed ``v0``)."""
+        """The rover's limits times ``margin`` (speed also capped at the cruise speed ``v0``; the
+        curvature at ``margin`` over the minimum turning radius)."""
+        radius = limits.min_turn_radius_m
         return ProfileLimits(
             max_speed_mps=min(v0_mps, limits.max_speed_mps),
             max_turn_rate_radps=margin * limits.max_turn_rate_radps,
@@ -73,7 +77,8 @@ class ProfileLimits:
             track_width_m=limits.track_width_m,
             max_accel_mps2=margin * limits.max_accel_mps2,
             max_ang_accel_radps2=margin * limits.max_ang_accel_radps2,
-            actuator_lag_s=actuator_lag_s, corner_tolerance_m=corner_tolerance_m)
+            actuator_lag_s=actuator_lag_s, corner_tolerance_m=corner_tolerance_m,
+            max_curvature_radpm=margin / radius if radius > 0.0 else math.inf)
 
 
 # --- 1. the posture: corners become arcs -------------------------------------------------------
@@ -266,7 +271,9 @@ def corner_piece(turn_rad: float, room_m: float, limits: ProfileLimits) -> tuple
                                                                                  list[float], float]:
     """The gentlest corner curve (the smallest peak curvature, so the fastest) that passes within
     ``corner_tolerance_m`` of the vertex and starts no more than ``room_m`` before it. Bisection
-    on the peak curvature: both the deviation and the room taken shrink as it grows.
+    on the peak curvature: both the deviation and the room taken shrink as it grows. The peak is
+    at most ``max_curvature_radpm``: a rover that cannot turn tighter passes farther from the
+    vertex than the tolerance (the tightest curve it can drive).
     Returns ``kappa_peak, T, speed, xs, ys, thetas, kappas, ds``."""
     def fit(kappa: float, samples: int) -> tuple[float, float, float, tuple[list[float], list[float], list[float],
                                                                               list[float], float]]:
@@ -275,7 +282,8 @@ def corner_piece(turn_rad: float, room_m: float, limits: ProfileLimits) -> tuple
         T, deviation = corner_fit(turn_rad, curve[0], curve[1])
         return T, deviation, speed, curve
 
-    lo, hi = math.log(abs(turn_rad) / (4.0 * max(room_m, 1e-3))), math.log(1e3)
+    lo, hi = math.log(abs(turn_rad) / (4.0 * max(room_m, 1e-3))), math.log(min(1e3, limits.max_curvature_radpm))
+    lo = min(lo, hi)
     for _ in range(40):
         mid = 0.5 * (lo + hi)
         kappa = math.exp(mid)
