@@ -253,7 +253,8 @@ def came_to_rest_past_the_corner(track: Track, rest_s: float = 2.0) -> bool:
     return moved and bool(recent) and max(recent) < 0.08 and track.poses[0][0] < now - 3 * rest_s
 
 
-def test_the_same_mission_in_auto_for_comparison(sitl: Sitl) -> None:
+def fly_auto(sitl: Sitl, name: str) -> dict[str, float]:
+    """The mission in ArduPilot's own AUTO at the same cruise speed, measured as GUIDED is."""
     link = sitl.observer()
     try:
         request_streams(link)
@@ -276,7 +277,13 @@ def test_the_same_mission_in_auto_for_comparison(sitl: Sitl) -> None:
     assert came_to_rest_past_the_corner(track), ("AUTO did not finish the mission", track.reached,
                                                  track.poses[-1], track.modes)
     begin, end = tracking_window(track, t0)
-    print_figures("auto", path_figures(track, start_ne, begin, end))
+    figures = path_figures(track, start_ne, begin, end)
+    print_figures(name, figures)
+    return figures
+
+
+def test_the_same_mission_in_auto_for_comparison(sitl: Sitl) -> None:
+    fly_auto(sitl, "auto")
 
 
 async def in_guided(watcher: Watcher) -> None:
@@ -392,12 +399,17 @@ def _print_comparison(capsys: pytest.CaptureFixture[str]) -> Any:
             print(f"\n[sitl] {name}: " + ", ".join(f"{k} {v:.3f}" for k, v in figures.items()))
 
 
+#: ArduPilot's Ackermann car model, measured on its SITL (bench/sitl_step_response.py --model rover, and
+#: yaw-rate targets beyond it): its yaw rate follows a target with a mean delay of 0.23 s, and it turns
+#: no tighter than 0.9 m (at 0.5 and at 1 m/s).
+CAR_ROVER = {"actuator_lag_s": 0.23, "min_turn_radius_m": 0.9}
+
+
 def test_the_car_model_flies_the_mission_in_guided_to_rest(tmp_path: Path) -> None:
-    # ArduPilot's Ackermann car lags its commands by about 0.4 s: the profile plans for that.
     (tmp_path / "car").mkdir()
     car = start_sitl(tmp_path / "car", model="rover")
     try:
-        config = guided_config(car, rover={"actuator_lag_s": 0.4})
+        config = guided_config(car, rover=CAR_ROVER)
         summary, track, t0, _, start_ne = run_guided(car, config)
         assert summary.exit_code == 0, (summary.ended_by, summary.failsafes)
         assert "at rest" in summary.ended_by
@@ -405,5 +417,14 @@ def test_the_car_model_flies_the_mission_in_guided_to_rest(tmp_path: Path) -> No
         figures = path_figures(track, start_ne, begin, end)
         print_figures("guided-car", figures)
         assert figures["rest_distance_m"] < config.control.goal_tolerance_m + 0.05
+    finally:
+        car.stop()
+
+
+def test_the_same_mission_in_auto_on_the_car_for_comparison(tmp_path: Path) -> None:
+    (tmp_path / "car").mkdir()
+    car = start_sitl(tmp_path / "car", model="rover")
+    try:
+        fly_auto(car, "auto-car")
     finally:
         car.stop()
