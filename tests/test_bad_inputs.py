@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from service.config import ConfigError, load_waypoints
+from service.config import PLANNED_PROFILE_MAX_POINTS, ConfigError, load_waypoints
 from service.tracking.paths import ExpressionError, NumericCurve, WaypointPath, check_curve_finite, compile_expression
 
 REPO = Path(__file__).resolve().parent.parent
@@ -212,9 +212,10 @@ def test_sigterm_while_waiting_for_devices_ends_the_start_up(tmp_path: Path) -> 
 def test_a_planned_path_beyond_its_point_limit_is_refused_in_one_line(tmp_path: Path) -> None:
     waypoints = tmp_path / "dense.yaml"
     waypoints.write_text("frame: local_ned\npoints:\n" + "".join(f"  - [{i * 0.1:.1f}, {(i % 2) * 0.1:.1f}]\n"
-                                                                   for i in range(2000)))
+                                                                   for i in range(PLANNED_PROFILE_MAX_POINTS + 1)))
     config = tmp_path / "rover.yaml"
     config.write_text(f"control: {{path: {{kind: waypoints, file: '{waypoints}', profile: planned}}}}\n")
-    _assert_one_line(_neurotrack("check", str(config)), "rover.yaml", "control.path", "at most 500 points")
+    _assert_one_line(_neurotrack("check", str(config)), "rover.yaml", "control.path",
+                     f"at most {PLANNED_PROFILE_MAX_POINTS} points")
     config.write_text(f"control: {{path: {{kind: waypoints, file: '{waypoints}', profile: paper}}}}\n")
     assert _neurotrack("check", str(config)).returncode == 0
