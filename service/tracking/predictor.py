@@ -15,8 +15,8 @@ command held). Over the horizon ``H`` the last command is held: ``v(s) = u + (v0
 the heading is exact, ``theta(s) = theta0 + u_w s + (w0 - u_w) T (1 - exp(-s/T))``, and the
 position is integrated at the midpoints of :data:`SUBSTEPS` equal steps (:func:`predict_pose`).
 
-The functions take their ``cos``, ``sin`` and ``exp``, so that the same code runs on floats here and
-on numpy arrays in :mod:`service.tracking.batch`. Pure: no state, no I/O.
+``predict_pose`` takes its ``cos`` and ``sin`` (the decays are constants), so that the same code
+runs on floats here and on numpy arrays in :mod:`service.tracking.batch`. Pure: no state, no I/O.
 """
 
 from __future__ import annotations
