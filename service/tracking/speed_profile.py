@@ -29,9 +29,13 @@ own, so the controller keeps room for its corrections.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
 
 from service.tracking.geometry import Polyline
 from service.tracking.limits import RoverLimits
@@ -57,11 +61,15 @@ class ProfileLimits:
     #: the desired acceleration and turn rate have no steps (a bounded jerk); they are taken
     #: this much time ahead along the path, so the lag does not delay them.
     speed_smoothing_s: float = 0.2
+    #: The largest curvature a corner's curve may have (a car's steering limit), 1/m; inf for none.
+    max_curvature_radpm: float = math.inf
 
     @staticmethod
     def from_rover(limits: RoverLimits, v0_mps: float, actuator_lag_s: float, corner_tolerance_m: float,
                    margin: float = 0.8) -> ProfileLimits:
-        """The rover's limits times ``margin`` (speed also capped at the cruise speed ``v0``)."""
+        """The rover's limits times ``margin`` (speed also capped at the cruise speed ``v0``; the
+        curvature at ``margin`` over the minimum turning radius)."""
+        radius = limits.min_turn_radius_m
         return ProfileLimits(
             max_speed_mps=min(v0_mps, limits.max_speed_mps),
             max_turn_rate_radps=margin * limits.max_turn_rate_radps,
@@ -69,7 +77,8 @@ class ProfileLimits:
             track_width_m=limits.track_width_m,
             max_accel_mps2=margin * limits.max_accel_mps2,
             max_ang_accel_radps2=margin * limits.max_ang_accel_radps2,
-            actuator_lag_s=actuator_lag_s, corner_tolerance_m=corner_tolerance_m)
+            actuator_lag_s=actuator_lag_s, corner_tolerance_m=corner_tolerance_m,
+            max_curvature_radpm=margin / radius if radius > 0.0 else math.inf)
 
 
 # --- 1. the posture: corners become arcs -------------------------------------------------------
@@ -170,25 +179,40 @@ def corner_curvature(s_m: float, kappa_peak: float, transition_m: float, arc_m: 
     return kappa_peak * max(1.0 - (s_m - transition_m - arc_m) / transition_m, 0.0) if transition_m > 0.0 else 0.0
 
 
-def integrate_corner(turn_rad: float, kappa_peak: float, transition_m: float,
-                     samples: int) -> tuple[list[float], list[float], list[float], list[float], float]:
-    """The corner's curve from its entry (origin, heading 0): ``xs, ys, thetas, kappas`` every
-    ``ds``, and ``ds``. The ramps each turn by ``kappa transition / 2``, the arc by the rest."""
+def _corner_curve(turn_rad: float, kappa_peak: float, transition_m: float,
+                  samples: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64],
+                                         npt.NDArray[np.float64], float]:
+    """:func:`integrate_corner` over numpy arrays: the same sums, in the same order."""
     turn = abs(turn_rad)
     transition_m = min(transition_m, turn / kappa_peak)
     arc_m = turn / kappa_peak - transition_m
-    length_m = 2.0 * transition_m + arc_m
-    ds = length_m / samples
+    ds = (2.0 * transition_m + arc_m) / samples
     sign = 1.0 if turn_rad > 0.0 else -1.0
-    xs, ys, thetas, kappas = [0.0], [0.0], [0.0], [0.0]
-    for k in range(1, samples + 1):
-        k_mid = sign * corner_curvature((k - 0.5) * ds, kappa_peak, transition_m, arc_m)
-        theta_mid = thetas[-1] + 0.5 * k_mid * ds
-        xs.append(xs[-1] + ds * math.cos(theta_mid))
-        ys.append(ys[-1] + ds * math.sin(theta_mid))
-        thetas.append(thetas[-1] + k_mid * ds)
-        kappas.append(sign * corner_curvature(k * ds, kappa_peak, transition_m, arc_m))
+
+    def curvature(s_m: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:  # corner_curvature, elementwise
+        if transition_m <= 0.0:
+            return np.where(s_m <= arc_m, kappa_peak, 0.0)
+        down = kappa_peak * np.maximum(1.0 - (s_m - transition_m - arc_m) / transition_m, 0.0)
+        return np.where(s_m < transition_m, kappa_peak * s_m / transition_m,
+                        np.where(s_m <= transition_m + arc_m, kappa_peak, down))
+
+    k = np.arange(1, samples + 1, dtype=np.float64)
+    k_mid = sign * curvature((k - 0.5) * ds)
+    thetas = np.concatenate(([0.0], np.cumsum(k_mid * ds)))
+    theta_mid = thetas[:-1] + 0.5 * k_mid * ds
+    xs = np.concatenate(([0.0], np.cumsum(ds * np.cos(theta_mid))))
+    ys = np.concatenate(([0.0], np.cumsum(ds * np.sin(theta_mid))))
+    kappas = np.concatenate(([0.0], sign * curvature(k * ds)))
     return xs, ys, thetas, kappas, ds
+
+
+def integrate_corner(turn_rad: float, kappa_peak: float, transition_m: float,
+                     samples: int) -> tuple[list[float], list[float], list[float], list[float], float]:
+    """The corner's curve from its entry (origin, heading 0): ``xs, ys, thetas, kappas`` every
+    ``ds``, and ``ds``. The ramps each turn by ``kappa transition / 2``, the arc by the rest; the
+    heading is summed step by step, the position at each step's mid-heading."""
+    xs, ys, thetas, kappas, ds = _corner_curve(turn_rad, kappa_peak, transition_m, samples)
+    return xs.tolist(), ys.tolist(), thetas.tolist(), kappas.tolist(), ds
 
 
 def corner_fit(turn_rad: float, xs: list[float], ys: list[float]) -> tuple[float, float]:
@@ -201,10 +225,37 @@ def corner_fit(turn_rad: float, xs: list[float], ys: list[float]) -> tuple[float
     return vx, deviation
 
 
+def corner_fit_of(turn_rad: float, kappa_peak: float, transition_m: float, samples: int) -> tuple[float, float]:
+    """:func:`corner_fit` of :func:`integrate_corner`'s curve, on its arrays (a corner's search
+    evaluates dozens of curves: in pure Python that cost about 5 ms a corner)."""
+    xs, ys, _, _, _ = _corner_curve(turn_rad, kappa_peak, transition_m, samples)
+    vx = float(xs[-1] - ys[-1] / math.tan(turn_rad))
+    return vx, float(np.min(np.hypot(xs - vx, ys)))
+
+
 def corner_speed_mps(kappa_peak: float, limits: ProfileLimits) -> float:
     """The speed through a corner of peak curvature ``kappa``: :func:`turn_speed_limit_mps`
     without the ramp-up term (the transitions give the turn rate its time)."""
     return turn_speed_limit_mps(kappa_peak, limits, ramp=False)
+
+
+def ramp_speed_limit_mps(piece: CornerPiece, limits: ProfileLimits) -> float:
+    """The speed at which the turn rate ``w = v kappa`` of a corner's curve rises and falls no faster
+    than the planned angular acceleration: ``dw/dt = v^2 dkappa/ds <= alpha``, so
+    ``v <= sqrt(alpha / max |dkappa/ds|)``. For a corner whose ramps have the length
+    :func:`transition_length_m` asks, this is the speed they were made for; a small turn has
+    shorter ramps (the curvature turns back before its peak would need them), and a slower speed."""
+    if math.isinf(limits.max_ang_accel_radps2):
+        return math.inf
+    steepest = max(abs(b - a) for a, b in itertools.pairwise(piece.kappas)) / piece.ds_m
+    return math.sqrt(limits.max_ang_accel_radps2 / steepest) if steepest > 0.0 else math.inf
+
+
+def piece_speed_cap_mps(piece: Piece | CornerPiece, limits: ProfileLimits) -> float:
+    """The fastest along a piece: :func:`corner_speed_mps` of its peak curvature, and for a
+    corner's curve also :func:`ramp_speed_limit_mps`."""
+    cap = corner_speed_mps(piece.kappa_radpm, limits)
+    return min(cap, ramp_speed_limit_mps(piece, limits)) if isinstance(piece, CornerPiece) else cap
 
 
 def transition_length_m(kappa_peak: float, speed_mps: float, limits: ProfileLimits) -> float:
@@ -220,7 +271,9 @@ def corner_piece(turn_rad: float, room_m: float, limits: ProfileLimits) -> tuple
                                                                                  list[float], float]:
     """The gentlest corner curve (the smallest peak curvature, so the fastest) that passes within
     ``corner_tolerance_m`` of the vertex and starts no more than ``room_m`` before it. Bisection
-    on the peak curvature: both the deviation and the room taken shrink as it grows.
+    on the peak curvature: both the deviation and the room taken shrink as it grows. The peak is
+    at most ``max_curvature_radpm``: a rover that cannot turn tighter passes farther from the
+    vertex than the tolerance (the tightest curve it can drive).
     Returns ``kappa_peak, T, speed, xs, ys, thetas, kappas, ds``."""
     def fit(kappa: float, samples: int) -> tuple[float, float, float, tuple[list[float], list[float], list[float],
                                                                               list[float], float]]:
@@ -229,10 +282,13 @@ def corner_piece(turn_rad: float, room_m: float, limits: ProfileLimits) -> tuple
         T, deviation = corner_fit(turn_rad, curve[0], curve[1])
         return T, deviation, speed, curve
 
-    lo, hi = math.log(abs(turn_rad) / (4.0 * max(room_m, 1e-3))), math.log(1e3)
+    lo, hi = math.log(abs(turn_rad) / (4.0 * max(room_m, 1e-3))), math.log(min(1e3, limits.max_curvature_radpm))
+    lo = min(lo, hi)
     for _ in range(40):
         mid = 0.5 * (lo + hi)
-        T, deviation, _, _ = fit(math.exp(mid), 200)
+        kappa = math.exp(mid)
+        T, deviation = corner_fit_of(turn_rad, kappa, transition_length_m(kappa, corner_speed_mps(kappa, limits),
+                                                                           limits), 200)
         if deviation <= limits.corner_tolerance_m and room_m >= T:
             hi = mid
         else:
@@ -346,6 +402,17 @@ def planned_speed_mps(s_m: float, pieces: Sequence[PathPiece], caps_mps: Sequenc
         else:
             speed = min(speed, braking_speed_mps(piece.s_start_m - s_m, cap, a, lag))
     return max(speed, 0.0)
+
+
+def influence_m(cap_mps: float, limits: ProfileLimits) -> float:
+    """How far from a piece of speed cap ``cap`` the planned speed can still be below the top speed
+    because of it: before it, the braking distance from the top speed down to ``cap``
+    (:func:`braking_speed_mps`); after it, the distance to accelerate back (shorter). Beyond this a
+    piece's curve is above the top speed and cannot lower the minimum of
+    :func:`planned_speed_mps`, so only the pieces within it need to be looked at."""
+    v_max, a = limits.max_speed_mps, limits.max_accel_mps2
+    excess = max(v_max - cap_mps, 0.0)
+    return excess * limits.actuator_lag_s + (0.0 if math.isinf(a) else (v_max * v_max - cap_mps * cap_mps) / (2.0 * a))
 
 
 def smoothed_speed_mps(previous_mps: float, target_mps: float, dt_s: float, smoothing_s: float) -> float:
