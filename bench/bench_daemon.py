@@ -460,9 +460,10 @@ def child_bare_loop(rate_hz: float, seconds: float) -> dict[str, Any]:
     return asyncio.run(main())
 
 
-def child_bare_schedule(rate_hz: float, seconds: float) -> dict[str, Any]:
+def child_bare_schedule(rate_hz: float, seconds: float, fine: bool = True) -> dict[str, Any]:
     """The loop floor: the daemon's own schedule on the daemon's event loop, doing nothing per cycle. Like
-    the daemon it skips (and counts) the periods a late cycle overran, so its misses are the machine's."""
+    the daemon it skips (and counts) the periods a late cycle overran, so its misses are the machine's.
+    ``fine=False``: on asyncio's default loop instead (epoll, whose timeouts are whole milliseconds)."""
     from service import schedule
     from service.systemd import SystemdNotifier
 
@@ -480,7 +481,7 @@ def child_bare_schedule(rate_hz: float, seconds: float) -> dict[str, Any]:
                 break
         return {"command_times": starts}
 
-    return schedule.run(main())
+    return schedule.run(main()) if fine else asyncio.run(main())
 
 
 def run_child(args: list[str], timeout_s: float = 180.0) -> dict[str, Any]:
@@ -1123,12 +1124,15 @@ def stage_loop(seconds: float) -> None:
           "late cycle overran); a cycle reacting to a pose runs early in its period, so periods spread up to 2x;\n"
           "   bare sleep: asyncio.sleep to each deadline, catching up late cycles back to back (it never skips, so\n"
           "   never misses by this count); bare schedule: the daemon's schedule and event loop with no work, which\n"
-          "   skips like the daemon: its misses are what the machine's load alone costs, the daemon's baseline")
+          "   skips like the daemon: its misses are what the machine's load alone costs, the daemon's baseline;\n"
+          "   ... on epoll: the same on asyncio's default loop, whose epoll timeouts are whole milliseconds\n"
+          "   rounded up (the daemon's loop waits to the microsecond: service.schedule.FineTimeoutSelector)")
     print(f"   {'rate':>6} {'loop':>14} {'cycles':>7} {'missed':>7} {'miss %':>7} {'period p1':>11} "
           f"{'period p99':>11} {'period std':>11}  misses vs bare schedule   (target at 1 kHz: < 0.1 %)")
     for rate in (100.0, 500.0, 1000.0):
         rows = [("bare sleep", run_child(["bare-loop", str(rate), str(seconds)])["command_times"]),
                 ("bare schedule", run_child(["bare-schedule", str(rate), str(seconds)])["command_times"]),
+                ("... on epoll", run_child(["bare-schedule-epoll", str(rate), str(seconds)])["command_times"]),
                 ("CAN daemon", run_child(["can-daemon", str(rate), "1", str(seconds), "loop"])["command_times"]),
                 ("MAVLink daemon", asyncio.run(mavlink_loop(rate, seconds)))]
         bare_misses = math.nan
@@ -1157,6 +1161,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             result = child_bare_loop(float(rest[0]), float(rest[1]))
         elif kind == "bare-schedule":
             result = child_bare_schedule(float(rest[0]), float(rest[1]))
+        elif kind == "bare-schedule-epoll":
+            result = child_bare_schedule(float(rest[0]), float(rest[1]), fine=False)
         elif kind == "can-echo":
             result = child_can_echo(float(rest[0]))
         else:
