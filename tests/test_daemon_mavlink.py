@@ -125,7 +125,8 @@ def test_vehicle_reboot_is_a_failsafe_named_as_a_reboot() -> None:
 
 
 def test_after_a_reboot_that_moved_the_origin_the_run_does_not_resume() -> None:
-    """A pilot hands control back after the reboot; the new EKF origin (where the rover stood) is refused."""
+    """A pilot hands control back after the reboot: a reboot is not a takeover, so even with
+    resume_after_takeover the run has ended on it (the new EKF origin is never driven in)."""
     port = free_tcp_port()
 
     async def scenario() -> RunSummary:
@@ -155,7 +156,7 @@ def test_after_a_reboot_that_moved_the_origin_the_run_does_not_resume() -> None:
     assert states.count("tracking") == 1, summary.states
     assert summary.exit_code != 0
     causes = " | ".join([*summary.failsafes, summary.ended_by])
-    assert "its origin moved" in causes, causes
+    assert "autopilot rebooted" in causes and "took over" not in causes, causes
 
 
 def test_pose_from_the_autopilot_with_wheels_over_can_is_a_valid_combination() -> None:
