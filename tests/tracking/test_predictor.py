@@ -53,9 +53,36 @@ def test_from_rest_the_rover_covers_what_the_first_order_lag_lets_it() -> None:
 def test_the_model_follows_the_command_through_the_lag() -> None:
     v, w = 0.0, 0.0
     decay = math.exp(-0.01 / LAG_S)
-    for _ in range(int(LAG_S / 0.01)):
+    for k in range(1, 41):
         v, w = lagged_twist(v, w, 1.0, -2.0, decay)
-    assert (v, w) == pytest.approx((1.0 - math.exp(-1.0), -2.0 * (1.0 - math.exp(-1.0))), rel=1e-9)
+        rise = 1.0 - math.exp(-k * 0.01 / LAG_S)
+        assert (v, w) == pytest.approx((rise, -2.0 * rise), rel=1e-9), k
+
+
+def test_the_position_follows_the_lagging_turn_as_a_fine_integration_does() -> None:
+    # The rover at 1 m/s straight, commanded to turn at 2 rad/s: its turn rate rises through the lag.
+    x, y, theta = predict(0.0, 0.0, 0.0, 1.0, 0.0, 1.0, 2.0)
+    fine_x = fine_y = 0.0
+    n = 20_000
+    for i in range(n):
+        s = (i + 0.5) * LAG_S / n
+        heading = 2.0 * s - 2.0 * LAG_S * (1.0 - math.exp(-s / LAG_S))
+        fine_x += LAG_S / n * math.cos(heading)
+        fine_y += LAG_S / n * math.sin(heading)
+    assert theta == pytest.approx(2.0 * LAG_S * math.exp(-1.0), abs=1e-12)
+    assert math.dist((x, y), (fine_x, fine_y)) < 1e-3  # 4 midpoint steps (5e-4 off) against 20,000
+
+
+def test_a_steady_turn_is_summed_at_four_midpoints() -> None:
+    # Four midpoint steps of h along a circle sum, in closed form, to v h sin(w H) / (2 sin(w h / 2)).
+    v, w = 0.8, 1.5
+    x, _, _ = predict(0.0, 0.0, 0.0, v, w, v, w)
+    h = LAG_S / 4
+    assert x == pytest.approx(v * h * math.sin(w * LAG_S) / (2.0 * math.sin(w * h / 2.0)), rel=1e-12)
+
+
+def test_a_zero_horizon_predicts_the_measured_pose() -> None:
+    assert predict(1.0, 2.0, 0.5, 0.3, 0.2, 1.0, -1.0, horizon_s=0.0) == pytest.approx((1.0, 2.0, 0.5), abs=1e-15)
 
 
 def test_the_same_functions_on_arrays_give_the_scalar_figures() -> None:
