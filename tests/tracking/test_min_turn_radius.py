@@ -25,8 +25,9 @@ def test_a_command_tighter_than_the_turning_radius_keeps_its_speed_and_turns_at_
     assert limited.limited_by == ("min_turn_radius",)
     assert apply_limits(0.0, 0.5, Twist2D(0.0, 0.0), 0.01, CAR).twist.w_radps == 0.0  # no turn at rest
     assert apply_limits(-0.5, -1.0, Twist2D(-0.5, -0.55), 0.01, CAR).twist.w_radps == pytest.approx(-0.5 / 0.9)
-    # Within the radius: untouched; and a rover without one (the default) turns on the spot.
+    # Within the radius, and exactly at it: untouched; and a rover without one (the default) turns on the spot.
     assert apply_limits(0.9, 0.5, Twist2D(0.9, 0.5), 0.01, CAR).limited_by == ()
+    assert apply_limits(0.9, 1.0, Twist2D(0.9, 1.0), 0.01, CAR).limited_by == ()
     assert apply_limits(0.0, 0.5, Twist2D(0.0, 0.5), 0.01, RoverLimits()).twist.w_radps == 0.5
 
 
@@ -64,6 +65,12 @@ def test_the_planned_corners_are_no_tighter_than_the_radius_allows() -> None:
 def _without_radius() -> RoverLimits:
     return RoverLimits(max_speed_mps=1.5, max_turn_rate_radps=1.5, max_wheel_speed_radps=20.0, max_accel_mps2=1.0,
                        max_ang_accel_radps2=2.0)
+
+
+def test_a_negative_or_endless_radius_is_refused_naming_it() -> None:
+    for radius in (-0.5, math.inf, math.nan):
+        with pytest.raises(ValueError, match=r"RoverLimits\.min_turn_radius_m must be >= 0 and finite"):
+            RoverLimits(min_turn_radius_m=radius)
 
 
 def test_the_config_gives_the_radius_to_the_limits_and_refuses_a_negative_one() -> None:
