@@ -20,7 +20,7 @@ import numpy.typing as npt
 
 from service.tracking.geometry import Polyline
 from service.tracking.paths import PlannedWaypointPath, Reference, Trajectory, WaypointPath
-from service.tracking.speed_profile import CornerPiece, Piece
+from service.tracking.speed_profile import CornerPiece
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -31,6 +31,9 @@ _TWO_PI = 2.0 * math.pi
 _SMALL_DTHETA_RAD = 1e-6  # as service.tracking.kinematics
 #: Samples per block in the search for the closest point of a corner's curve.
 _BLOCK = 16
+#: The longest interval of arc length over which the planned speed's pieces are sorted out.
+_SPEED_INTERVAL_M = 0.1
+_EMPTY: Array = np.empty(0)
 
 
 def wrap_angle_rad(angle_rad: Array) -> Array:
@@ -299,16 +302,20 @@ class BatchWaypointPath:
         return np.maximum(np.searchsorted(self._start, s_m, side="right") - 1, 0)
 
     def _project_robot(self, x: Array, y: Array) -> None:
+        """Each robot's closest point, from its last segment on to its desired point's, in order
+        (the first closest wins): a few segments per candidate wherever each one is."""
+        first = self._robot_segment
+        last = np.maximum(self._segment_of(self.s_d_m), first)
         best_sq = np.full(x.shape, np.inf)
-        best_s, best_index = self.s_robot_m.copy(), self._robot_segment.copy()
-        last = np.maximum(self._segment_of(self.s_d_m), self._robot_segment)
-        for index in range(int(self._robot_segment.min()), int(last.max()) + 1):
+        best_s, best_index = self.s_robot_m.copy(), first.copy()
+        top = self._len.size - 1
+        for step in range(int((last - first).max()) + 1):
+            index = np.minimum(first + step, top)
             ax, ay, ux, uy = self._ax[index], self._ay[index], self._ux[index], self._uy[index]
-            length = self._len[index]
-            along = np.clip((x - ax) * ux + (y - ay) * uy, 0.0, length)
+            along = np.clip((x - ax) * ux + (y - ay) * uy, 0.0, self._len[index])
             dx, dy = x - ax - along * ux, y - ay - along * uy
             distance_sq = dx * dx + dy * dy
-            better = (distance_sq < best_sq) & (index >= self._robot_segment) & (index <= last)
+            better = (distance_sq < best_sq) & (first + step <= last)
             best_sq = np.where(better, distance_sq, best_sq)
             best_s = np.where(better, self._start[index] + along, best_s)
             best_index = np.where(better, index, best_index)
@@ -337,7 +344,11 @@ class BatchWaypointPath:
 class BatchPlannedPath:
     """The planned waypoint path (:class:`service.tracking.paths.PlannedWaypointPath`, the speed
     profile of :mod:`service.tracking.speed_profile`): its smoothed pieces and planned speed shared,
-    the desired point, its speed and the robot's closest point per candidate."""
+    the desired point, its speed and the robot's closest point per candidate.
+
+    Every piece lives in flat tables (a corner's samples one after another, a straight's start and
+    direction), so each step is a few gathers over the candidates wherever each one is on the path,
+    never a loop over the pieces between the first and the last candidate."""
 
     def __init__(self, reference: PlannedWaypointPath, n: int) -> None:
         pieces = reference.pieces
@@ -345,20 +356,40 @@ class BatchPlannedPath:
         self._s_start = np.array([p.s_start_m for p in pieces])
         self._s_end = np.array([p.s_end_m for p in pieces])
         self._caps = np.array(reference.caps_mps)
-        self._is_corner = [isinstance(p, CornerPiece) for p in pieces]
-        # Every piece's samples in one table (a straight: its two ends), for the posture lookup.
+        self._is_corner = np.array([isinstance(p, CornerPiece) for p in pieces])
         self._corner_xy: list[tuple[Array, Array] | None] = []
+        # The samples of every piece in one table (a straight: two placeholders, never read for it),
+        # and each straight's start and direction (a corner: zeros, never read for it).
+        samples: list[tuple[float, float, float, float]] = []
+        offset, count, ds, length, straight = [], [], [], [], []
         for p in pieces:
+            offset.append(len(samples))
+            length.append(p.length_m)
             if isinstance(p, CornerPiece):
                 self._corner_xy.append((np.array(p.xs), np.array(p.ys)))
+                samples += zip(p.xs, p.ys, p.thetas, p.kappas, strict=True)
+                count.append(len(p.xs))
+                ds.append(p.ds_m)
+                straight.append((0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
             else:
                 if p.kappa_radpm != 0.0:
                     raise ValueError("batch planned path: a straight piece with a curvature")
                 self._corner_xy.append(None)
+                samples += [(p.x_m, p.y_m, p.heading_rad, 0.0)] * 2
+                count.append(2)
+                ds.append(1.0)
+                straight.append((p.x_m, p.y_m, math.cos(p.heading_rad), math.sin(p.heading_rad), p.heading_rad,
+                                 p.kappa_radpm))
+        self._xs, self._ys, self._thetas, self._kappas = (np.ascontiguousarray(c) for c in np.array(samples).T)
+        self._x0, self._y0, self._cos0, self._sin0, self._heading0, self._kappa0 = (
+            np.ascontiguousarray(c) for c in np.array(straight).T)
+        self._offset, self._count = np.array(offset, dtype=np.int64), np.array(count, dtype=np.int64)
+        self._ds, self._length = np.array(ds), np.array(length)
         self.limits = reference.limits
         self.length_m = reference.smooth_length_m
-        self._reach_lo, self._reach_hi = self._reach()
         self._block_cache: dict[int, tuple[Array, Array, Array]] = {}
+        self._blocks_table()
+        self._speed_table()
         self.tau_s = reference.tau_s
         self.free_lead_m, self.max_lead_m = reference.free_lead_m, reference.max_lead_m
         self.end_snap_m = reference.END_SNAP_M
@@ -376,75 +407,66 @@ class BatchPlannedPath:
     def _piece_of(self, s_m: Array) -> IntArray:
         return np.clip(np.searchsorted(self._s_start, s_m, side="right") - 1, 0, len(self._pieces) - 1)
 
-    def _pose_kappa_at(self, s_m: Array) -> tuple[Array, Array, Array, Array]:
-        """``(x, y, theta, kappa)`` on the smoothed path at ``s_m`` (clamped)."""
+    def _corner_point(self, index: IntArray, along: Array) -> tuple[IntArray, Array]:
+        """Where ``along`` falls among each row's corner samples: the flat index of the sample
+        before it and the fraction to the next, as :meth:`CornerPiece._index`."""
+        position = np.minimum(np.maximum(along, 0.0), self._length[index]) / self._ds[index]
+        j = np.minimum(position.astype(np.int64), self._count[index] - 2)
+        return self._offset[index] + j, position - j
+
+    def _pose_kappa_at(self, s_m: Array, want_pose: bool = True,
+                       want_kappa: bool = True) -> tuple[Array, Array, Array, Array]:
+        """``(x, y, theta, kappa)`` on the smoothed path at ``s_m`` (clamped); what is not wanted
+        is left empty."""
         s_m = np.minimum(np.maximum(s_m, 0.0), self.length_m)
         index = self._piece_of(s_m)
-        x, y, th, kappa = (np.empty_like(s_m) for _ in range(4))
-        for i in np.unique(index):
-            where = index == i
-            piece = self._pieces[int(i)]
-            along = s_m[where] - piece.s_start_m
-            if isinstance(piece, CornerPiece):
-                position = np.minimum(np.maximum(along, 0.0), piece.length_m) / piece.ds_m
-                j = np.minimum(position.astype(np.int64), len(piece.xs) - 2)
-                f = position - j
-                xs, ys = self._corner_xy[int(i)]  # type: ignore[misc]
-                ts, ks = np.array(piece.thetas), np.array(piece.kappas)
-                x[where] = xs[j] + f * (xs[j + 1] - xs[j])
-                y[where] = ys[j] + f * (ys[j + 1] - ys[j])
-                th[where] = ts[j] + f * (ts[j + 1] - ts[j])
-                kappa[where] = ks[j] + f * (ks[j + 1] - ks[j])
-            else:
-                assert isinstance(piece, Piece)
-                x[where] = piece.x_m + along * math.cos(piece.heading_rad)
-                y[where] = piece.y_m + along * math.sin(piece.heading_rad)
-                th[where] = piece.heading_rad
-                kappa[where] = piece.kappa_radpm
+        along = s_m - self._s_start[index]
+        g, f = self._corner_point(index, along)
+        corner = self._is_corner[index]
+        x = y = th = kappa = _EMPTY
+        if want_pose:
+            xs, ys, ts = self._xs, self._ys, self._thetas
+            x = np.where(corner, xs[g] + f * (xs[g + 1] - xs[g]), self._x0[index] + along * self._cos0[index])
+            y = np.where(corner, ys[g] + f * (ys[g + 1] - ys[g]), self._y0[index] + along * self._sin0[index])
+            th = np.where(corner, ts[g] + f * (ts[g + 1] - ts[g]), self._heading0[index])
+        if want_kappa:
+            ks = self._kappas
+            kappa = np.where(corner, ks[g] + f * (ks[g + 1] - ks[g]), self._kappa0[index])
         return x, y, th, kappa
 
     def _project_robot(self, x: Array, y: Array) -> None:
-        last = np.maximum(self._piece_of(self.s_d_m), self._robot_piece)
+        """Each robot's closest point, searched from its last piece on to its desired point's, in
+        order (the first closest wins), as the scalar path does."""
+        first = self._robot_piece
+        last = np.maximum(self._piece_of(self.s_d_m), first)
         best_sq = np.full(x.shape, np.inf)
-        best_s, best_index = self.s_robot_m.copy(), self._robot_piece.copy()
-        for index in range(int(self._robot_piece.min()), int(last.max()) + 1):
-            in_range = (index >= self._robot_piece) & (index <= last)
-            if not in_range.any():
-                continue
-            piece = self._pieces[index]
-            rows = np.flatnonzero(in_range)
-            px, py = x[rows], y[rows]
-            if isinstance(piece, CornerPiece):
-                xs, ys = self._corner_xy[index]  # type: ignore[misc]
-                along = self._closest_sample(index, px, py) * piece.ds_m
-                position = np.minimum(np.maximum(along, 0.0), piece.length_m) / piece.ds_m
-                j = np.minimum(position.astype(np.int64), len(piece.xs) - 2)
-                f = position - j
-                cx, cy = xs[j] + f * (xs[j + 1] - xs[j]), ys[j] + f * (ys[j + 1] - ys[j])
-            else:
-                c, s = math.cos(piece.heading_rad), math.sin(piece.heading_rad)
-                along = np.minimum(np.maximum((px - piece.x_m) * c + (py - piece.y_m) * s, 0.0), piece.length_m)
-                cx, cy = piece.x_m + along * c, piece.y_m + along * s
-            distance_sq = (px - cx) ** 2 + (py - cy) ** 2
-            better = distance_sq < best_sq[rows]
-            chosen = rows[better]
-            best_sq[chosen] = distance_sq[better]
-            best_s[chosen] = piece.s_start_m + along[better]
-            best_index[chosen] = index
+        best_s, best_index = self.s_robot_m.copy(), first.copy()
+        n_pieces = len(self._pieces)
+        for step in range(int((last - first).max()) + 1):
+            index = np.minimum(first + step, n_pieces - 1)
+            valid = first + step <= last
+            corner = valid & self._is_corner[index]
+            straight = valid & ~self._is_corner[index]
+            for rows, is_corner in ((np.flatnonzero(straight), False), (np.flatnonzero(corner), True)):
+                if rows.size == 0:
+                    continue
+                i, px, py = index[rows], x[rows], y[rows]
+                if is_corner:
+                    along = (self._closest_samples(i, px, py) - self._offset[i]) * self._ds[i]
+                    g, f = self._corner_point(i, along)
+                    cx = self._xs[g] + f * (self._xs[g + 1] - self._xs[g])
+                    cy = self._ys[g] + f * (self._ys[g + 1] - self._ys[g])
+                else:
+                    c, s, x0, y0 = self._cos0[i], self._sin0[i], self._x0[i], self._y0[i]
+                    along = np.minimum(np.maximum((px - x0) * c + (py - y0) * s, 0.0), self._length[i])
+                    cx, cy = x0 + along * c, y0 + along * s
+                distance_sq = (px - cx) ** 2 + (py - cy) ** 2
+                better = distance_sq < best_sq[rows]
+                chosen = rows[better]
+                best_sq[chosen] = distance_sq[better]
+                best_s[chosen] = self._s_start[i[better]] + along[better]
+                best_index[chosen] = i[better]
         self.s_robot_m, self._robot_piece = np.maximum(best_s, self.s_robot_m), best_index
-
-    def _reach(self) -> tuple[Array, Array]:
-        """Where each piece can lower the planned speed: from ``lo`` to ``hi`` of arc length. Beyond,
-        its braking or accelerating curve is above the fastest cap, which no speed exceeds (each
-        point is inside a piece, or at the end where the speed is 0), so skipping it is exact."""
-        a, lag = self.limits.max_accel_mps2, self.limits.actuator_lag_s
-        top = float(self._caps.max())
-        if math.isinf(a) or not math.isfinite(top):
-            return np.full(self._caps.shape, -math.inf), np.full(self._caps.shape, math.inf)
-        excess = (top * top - self._caps * self._caps) / (2.0 * a)
-        braking = (top - self._caps) * lag + excess
-        margin = 1e-6 + 1e-6 * self.length_m
-        return self._s_start - braking * 1.001 - margin, self._s_end + excess * 1.001 + margin
 
     def _blocks(self, index: int) -> tuple[Array, Array, Array]:
         """A corner's samples in blocks of ``_BLOCK``: each block's centre and radius."""
@@ -461,45 +483,113 @@ class BatchPlannedPath:
             self._block_cache[index] = cached
         return cached
 
-    def _closest_sample(self, index: int, px: Array, py: Array) -> IntArray:
-        """The index of each point's closest sample of a corner: the first smallest squared
-        distance, as :meth:`CornerPiece.closest_along_m`'s loop finds it. Searched in the three
-        blocks about the nearest block centre; a point for which any other block could hold a
-        sample as close (by its centre's distance less its radius) is searched in full."""
-        xs, ys = self._corner_xy[index]  # type: ignore[misc]
-        cx, cy, r = self._blocks(index)
-        to_centre = np.hypot(cx[None, :] - px[:, None], cy[None, :] - py[:, None])
+    def _blocks_table(self) -> None:
+        """Every corner's blocks in one table, a row per piece (padded far away: never nearest,
+        never in doubt)."""
+        corners = [i for i, c in enumerate(self._is_corner) if c]
+        width = max((self._blocks(i)[0].size for i in corners), default=1)
+        n_pieces = len(self._pieces)
+        self._block_cx = np.full((n_pieces, width), np.inf)
+        self._block_cy = np.full((n_pieces, width), np.inf)
+        self._block_r = np.zeros((n_pieces, width))
+        for i in corners:
+            cx, cy, r = self._blocks(i)
+            self._block_cx[i, :cx.size], self._block_cy[i, :cy.size], self._block_r[i, :r.size] = cx, cy, r
+        self._block_ids = np.arange(width)
+        self._window = np.arange(3 * _BLOCK)
+
+    def _closest_samples(self, index: IntArray, px: Array, py: Array) -> IntArray:
+        """The flat index of each point's closest sample of its own corner ``index``: the first
+        smallest squared distance, as :meth:`CornerPiece.closest_along_m`'s loop finds it. Searched
+        in the three blocks about the nearest block centre; a point for which any other block could
+        hold a sample as close (by its centre's distance less its radius) is searched in full."""
+        xs, ys = self._xs, self._ys
+        to_centre = np.hypot(self._block_cx[index] - px[:, None], self._block_cy[index] - py[:, None])
         nearest = np.argmin(to_centre, axis=1)
         first_block = np.maximum(nearest - 1, 0)
-        window = np.minimum(first_block[:, None] * _BLOCK + np.arange(3 * _BLOCK), xs.size - 1)
+        offset = self._offset[index]
+        window = (np.minimum(first_block[:, None] * _BLOCK + self._window, (self._count[index] - 1)[:, None])
+                  + offset[:, None])
         d_sq = (xs[window] - px[:, None]) ** 2 + (ys[window] - py[:, None]) ** 2
         pick = np.argmin(d_sq, axis=1)
         rows = np.arange(px.size)
         best, best_sq = window[rows, pick], d_sq[rows, pick]
-        blocks = np.arange(cx.size)
+        blocks = self._block_ids
         in_window = (blocks >= first_block[:, None]) & (blocks <= first_block[:, None] + 2)
-        bound = np.where(in_window, np.inf, to_centre - r)
+        bound = np.where(in_window, np.inf, to_centre - self._block_r[index])
         unsure = np.flatnonzero(np.min(bound, axis=1) <= np.sqrt(best_sq) * (1.0 + 1e-9) + 1e-12)
-        if unsure.size:
-            full = (xs[None, :] - px[unsure, None]) ** 2 + (ys[None, :] - py[unsure, None]) ** 2
-            best[unsure] = np.argmin(full, axis=1)
+        for i in np.unique(index[unsure]):
+            rows_i = unsure[index[unsure] == i]
+            cxs, cys = self._corner_xy[int(i)]  # type: ignore[misc]
+            full = (cxs[None, :] - px[rows_i, None]) ** 2 + (cys[None, :] - py[rows_i, None]) ** 2
+            best[rows_i] = np.argmin(full, axis=1) + self._offset[i]
         return np.asarray(best, dtype=np.int64)
 
+    def _closest_sample(self, index: int, px: Array, py: Array) -> IntArray:
+        """The index of each point's closest sample of the corner ``index`` (see :meth:`_closest_samples`)."""
+        pieces = np.full(px.shape, index, dtype=np.int64)
+        return np.asarray(self._closest_samples(pieces, px, py) - self._offset[index], dtype=np.int64)
+
+    def _speed_table(self) -> None:
+        """Which pieces can set the planned speed, per short interval of arc length: a piece's
+        braking, cap or accelerating curve is monotonic between the pieces' ends, so its least
+        and greatest over an interval are at the interval's ends; a piece whose least is above
+        another's greatest (or the stop's) never sets the speed there and is left out. The
+        minimum over the rest is the minimum over all: exact."""
+        a, lag = self.limits.max_accel_mps2, self.limits.actuator_lag_s
+        ends = np.concatenate([self._s_start, self._s_end, [0.0, self.length_m],
+                               np.linspace(0.0, self.length_m, int(self.length_m / _SPEED_INTERVAL_M) + 2)])
+        bounds = np.unique(np.clip(ends, 0.0, self.length_m))
+        if bounds.size < 2:
+            bounds = np.array([0.0, self.length_m])
+        lo_s, hi_s = bounds[:-1], bounds[1:]
+        mid = 0.5 * (lo_s + hi_s)
+
+        def limit(s: Array, case_s: Array) -> Array:  # (intervals, pieces), each piece's curve by its case
+            s, case_s = s[:, None], case_s[:, None]
+            behind = self._s_end <= case_s
+            inside = ~behind & (self._s_start <= case_s)
+            return np.where(behind, _accelerating_speed(s - self._s_end, self._caps, a),
+                            np.where(inside, self._caps, _braking_speed(self._s_start - s, self._caps, a, lag)))
+
+        at_lo, at_hi = limit(lo_s, mid), limit(hi_s, mid)
+        least, greatest = np.minimum(at_lo, at_hi), np.maximum(at_lo, at_hi)
+        stop = np.maximum(_braking_speed(self.length_m - lo_s, 0.0, a, lag),
+                          _braking_speed(self.length_m - hi_s, 0.0, a, lag))
+        ceiling = np.minimum(stop, greatest.min(axis=1))
+        with np.errstate(invalid="ignore"):
+            keep = ~(least > ceiling[:, None] * (1.0 + 1e-9) + 1e-9)
+        keep[:, 0] |= ~keep.any(axis=1)  # (any piece may stand in: it is one of the minimum's terms)
+        width = int(keep.sum(axis=1).max())
+        table = np.empty((keep.shape[0], width), dtype=np.int64)
+        for row, kept in enumerate(keep):
+            ids = np.flatnonzero(kept)
+            table[row, :ids.size], table[row, ids.size:] = ids, ids[0]
+        self._speed_bounds, self._speed_pieces = bounds, table
+
     def planned_speed(self, s_m: Array) -> Array:
-        """:func:`service.tracking.speed_profile.planned_speed_mps` per candidate (the pieces that
-        cannot lower it left out: see :meth:`_reach`)."""
+        """:func:`service.tracking.speed_profile.planned_speed_mps` per candidate (only the pieces
+        that can set it about each ``s_m``: see :meth:`_speed_table`)."""
         a, lag = self.limits.max_accel_mps2, self.limits.actuator_lag_s
         speed = _braking_speed(self.length_m - s_m, 0.0, a, lag)
-        lo, hi = self._reach_lo, self._reach_hi
-        near = np.flatnonzero((hi >= float(s_m.min())) & (lo <= float(s_m.max())))
-        for j in near:
-            s_start, s_end, cap = self._s_start[j], self._s_end[j], self._caps[j]
-            behind = s_end <= s_m
-            inside = ~behind & (s_start <= s_m)
-            limit = np.where(behind, _accelerating_speed(s_m - s_end, cap, a),
-                             np.where(inside, cap, _braking_speed(s_start - s_m, cap, a, lag)))
-            speed = np.minimum(speed, limit)
+        bounds = self._speed_bounds
+        interval = np.clip(np.searchsorted(bounds, s_m, side="right") - 1, 0, bounds.size - 2)
+        on_path = (s_m >= 0.0) & (s_m <= self.length_m)
+        candidates = self._speed_pieces[interval]
+        for column in range(candidates.shape[1]):
+            speed = np.minimum(speed, self._piece_limit(candidates[:, column], s_m, a, lag))
+        if not on_path.all():  # off the path (never while tracking): every piece
+            off = np.flatnonzero(~on_path)
+            for j in range(len(self._pieces)):
+                speed[off] = np.minimum(speed[off], self._piece_limit(np.full(off.size, j), s_m[off], a, lag))
         return np.maximum(speed, 0.0)
+
+    def _piece_limit(self, j: IntArray, s_m: Array, a: float, lag: float) -> Array:
+        s_start, s_end, cap = self._s_start[j], self._s_end[j], self._caps[j]
+        behind = s_end <= s_m
+        inside = ~behind & (s_start <= s_m)
+        return np.where(behind, _accelerating_speed(s_m - s_end, cap, a),
+                        np.where(inside, cap, _braking_speed(s_start - s_m, cap, a, lag)))
 
     def sample(self, k: int, t_s: float, dt_s: float, x_m: Array, y_m: Array) -> BatchDesired:
         length = self.length_m
@@ -514,14 +604,16 @@ class BatchPlannedPath:
         ahead_m = np.minimum(self.s_d_m + self._v_r * smoothing_s, length)
         free, most = self.free_lead_m, self.max_lead_m
         lead_factor = np.where(lead <= free, 1.0, np.where(lead >= most, 0.0, (most - lead) / (most - free)))
-        target = (np.minimum(self.planned_speed(ahead_m), self.planned_speed(self.s_d_m))
-                  * _start_ramp(t_s, self.tau_s) * lead_factor)
+        n = ahead_m.size
+        both = self.planned_speed(np.concatenate([ahead_m, self.s_d_m]))
+        target = np.minimum(both[:n], both[n:]) * _start_ramp(t_s, self.tau_s) * lead_factor
         if smoothing_s <= 0.0:
             self._v_r = target
         else:
             self._v_r = self._v_r + (target - self._v_r) * (1.0 - math.exp(-dt_s / smoothing_s))
-        _, _, _, kappa = self._pose_kappa_at(np.minimum(self.s_d_m + self._v_r * self.limits.actuator_lag_s, length))
-        x, y, th, _ = self._pose_kappa_at(self.s_d_m)
+        _, _, _, kappa = self._pose_kappa_at(np.minimum(self.s_d_m + self._v_r * self.limits.actuator_lag_s, length),
+                                             want_pose=False)
+        x, y, th, _ = self._pose_kappa_at(self.s_d_m, want_kappa=False)
         return BatchDesired(x, y, th, self._v_r, self._v_r * kappa, self.s_d_m >= length)
 
 
@@ -533,7 +625,7 @@ def _braking_speed(distance_m: Array, v_end_mps: float | Array, accel_mps2: floa
     return -aT + np.sqrt(aT * aT + 2.0 * accel_mps2 * (d + v_end_mps * lag_s) + v_end_mps * v_end_mps)
 
 
-def _accelerating_speed(distance_m: Array, v_start_mps: float, accel_mps2: float) -> Array:
+def _accelerating_speed(distance_m: Array, v_start_mps: float | Array, accel_mps2: float) -> Array:
     if math.isinf(accel_mps2):
         return np.full_like(distance_m, math.inf)
     return np.sqrt(v_start_mps * v_start_mps + 2.0 * accel_mps2 * np.maximum(distance_m, 0.0))
@@ -582,19 +674,20 @@ class BatchPathDistance:
             self._first = False
         else:
             first, last = self._segment_of(self.s_m - self.window_m), self._segment_of(self.s_m + self.window_m)
-        lo, hi = int(first.min()), int(last.max()) + 1
-        # All segments of the span at once, (N, S): the first smallest wins, as in the scalar loop.
-        ax, ay, ux, uy = self._ax[lo:hi], self._ay[lo:hi], self._ux[lo:hi], self._uy[lo:hi]
+        # Each candidate's own span of segments, (N, K): the first smallest wins, as in the scalar loop.
+        width = int((last - first).max()) + 1
+        index = first[:, None] + np.arange(width)
+        outside = index > last[:, None]
+        index = np.minimum(index, self._len.size - 1)
+        ax, ay, ux, uy = self._ax[index], self._ay[index], self._ux[index], self._uy[index]
         rel_x, rel_y = x[:, None] - ax, y[:, None] - ay
-        along = np.minimum(np.maximum(rel_x * ux + rel_y * uy, 0.0), self._len[lo:hi])
+        along = np.minimum(np.maximum(rel_x * ux + rel_y * uy, 0.0), self._len[index])
         dx, dy = rel_x - along * ux, rel_y - along * uy
         distance_sq = dx * dx + dy * dy
-        index = np.arange(lo, hi)
-        outside = (index < first[:, None]) | (index > last[:, None])
         distance_sq[outside] = np.inf
         best = np.argmin(distance_sq, axis=1)
         rows = np.arange(x.size)
         best_sq = distance_sq[rows, best]
-        best_s = self._start[lo + best] + along[rows, best]
+        best_s = self._start[index[rows, best]] + along[rows, best]
         self.s_m = best_s
         return np.asarray(np.sqrt(best_sq), dtype=np.float64)
