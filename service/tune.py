@@ -49,7 +49,7 @@ from service.tracking.batch import BatchGains, BatchLimits
 from service.tracking.paths import PlannedWaypointPath, WaypointPath
 from service.tracking.speed_profile import ProfileLimits
 from service.tracking.types import Pose2D
-from sim.batch import BatchPlantParams, BatchResult, BatchRun, run_batch
+from sim.batch import BatchPlantParams, BatchResult, BatchRun, run_batches
 
 CORNER_TOLERANCES_M = (0.03, 0.05, 0.1, 0.2)
 GAIN_RANGES = {"A": (1.0, 20.0), "B": (1.0, 6.0), "k2": (0.5, 10.0), "k3": (0.5, 12.0)}
@@ -315,13 +315,19 @@ def _duration_s(path: TunePath, rover: Rover) -> float:
 
 
 def evaluate(rover: Rover, candidates: Candidates, paths: Sequence[TunePath], variation_set: Sequence[Variation],
-             progress: Progress, stop: list[bool]) -> tuple[Figures, bool, int]:
-    """Every candidate on every path and variation; worst cases. One batch per corner tolerance
-    and path, the variations stacked as rows of it (each row its own plant). Returns the figures,
-    whether every run finished (False when stopped), and the candidate-steps simulated."""
+             progress: Progress, stop: list[bool], references: dict[tuple[int, float], WaypointPath] | None = None,
+             all_at_once: bool = False) -> tuple[Figures, bool, int]:
+    """Every candidate on every path and variation; worst cases. One run per corner tolerance and
+    path, the variations stacked as rows of it (each row its own plant); the runs of one corner
+    tolerance advance in one lock step (:func:`sim.batch.run_batches`), or all of them with
+    ``all_at_once``. ``references`` keeps the planned paths between calls (building one plans every
+    corner; the batch only reads it). Returns the figures, whether every run finished (False when
+    stopped: the tolerances done by then have their figures), and the candidate-steps simulated."""
     figures = Figures.empty(candidates.n)
     steps_total = 0
     n_var = len(variation_set)
+    references = {} if references is None else references
+    groups: list[list[tuple[Array, BatchRun, TunePath]]] = []
     for tolerance in sorted(set(candidates.corner_tolerance_m.tolist())):
         rows = np.flatnonzero(candidates.corner_tolerance_m == tolerance)
         group = candidates.take(rows)
@@ -334,25 +340,37 @@ def evaluate(rover: Rover, candidates: Candidates, paths: Sequence[TunePath], va
             np.concatenate([getattr(p, name) for p in plants]) for name in (
                 "motor_time_constant_s", "max_wheel_speed_radps", "max_wheel_accel_radps2", "slip_fraction",
                 "slip_std", "encoder_counts_per_rev", "encoder_noise_rad", "seed")))
-        for path in paths:
-            if stop[0]:
-                return figures, False, steps_total
-            progress.label = f"{path.name} tol {tolerance:g}"
-            dt_s = rover.dt_s
-            run = BatchRun(reference=rover.reference(path, tolerance), gains=gains, limits=rover.limits(n * n_var),
-                           plant=plant, initial_pose=path.start, dt_s=dt_s, duration_s=_duration_s(path, rover),
+        runs = []
+        for index, path in enumerate(paths):
+            key = (index, tolerance)
+            if key not in references:
+                references[key] = rover.reference(path, tolerance)
+            run = BatchRun(reference=references[key], gains=gains, limits=rover.limits(n * n_var),
+                           plant=plant, initial_pose=path.start, dt_s=rover.dt_s, duration_s=_duration_s(path, rover),
                            goal_tolerance_m=rover.config.control.goal_tolerance_m, odometry=True)
+            runs.append((rows, run, path))
+        groups.append(runs)
+    if all_at_once:
+        groups = [[run for group in groups for run in group]]
+    for group_runs in groups:
+        if stop[0]:
+            return figures, False, steps_total
+        sizes = [(math.floor(run.duration_s / run.dt_s + 1e-9), run.gains.n) for _, run, _ in group_runs]
+        progress.label = ", ".join(sorted({p.name for _, _, p in group_runs}))[:28]
 
-            def on_progress(k: int, _total: int, rows_in_batch: int = n * n_var) -> None:
-                progress.update(k * rows_in_batch)
+        def on_progress(k: int, _total: int, sizes: list[tuple[int, int]] = sizes) -> None:
+            progress.update(sum(min(k, steps) * n for steps, n in sizes))
 
-            result = run_batch(run, on_progress=on_progress, should_stop=lambda: stop[0])
-            if stop[0]:
-                return figures, False, steps_total
+        results = run_batches([run for _, run, _ in group_runs], on_progress=on_progress,
+                              should_stop=lambda: stop[0])
+        if stop[0]:
+            return figures, False, steps_total
+        for (rows, _, path), result in zip(group_runs, results, strict=True):
+            n = rows.size
             for v in range(n_var):
                 figures.add(rows, _rows_of(result, slice(v * n, (v + 1) * n)), not path.starts_off_path)
             steps_total += result.candidate_steps
-            progress.finish_batch(n * n_var * _duration_s(path, rover) / dt_s)
+        progress.finish_batch(sum(steps * n for steps, n in sizes))
     return figures, True, steps_total
 
 
@@ -396,7 +414,8 @@ def tune(config: DaemonConfig, config_name: str, paths: Sequence[TunePath], n_ca
           file=sys.stderr, flush=True)
     started = time.perf_counter()
     try:
-        stage1, complete1, steps1 = evaluate(rover, candidates, paths, variation_set[:1], progress, stop)
+        references: dict[tuple[int, float], WaypointPath] = {}
+        stage1, complete1, steps1 = evaluate(rover, candidates, paths, variation_set[:1], progress, stop, references)
         # Candidates stopped part-way have no figures for some path: they do not count.
         evaluated1 = stage1.runs == len(paths)
         # The current config's bounds: its own worst figures over every variation (stage 2 includes it).
@@ -406,7 +425,8 @@ def tune(config: DaemonConfig, config_name: str, paths: Sequence[TunePath], n_ca
         steps2 = 0
         stage2: Figures | None = None
         if complete1:
-            stage2, complete2, steps2 = evaluate(rover, finalists, paths, variation_set, progress, stop)
+            stage2, complete2, steps2 = evaluate(rover, finalists, paths, variation_set, progress, stop, references,
+                                                 all_at_once=True)
             if not complete2:
                 stage2 = None
     finally:

@@ -19,7 +19,7 @@ import math
 import random
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -29,6 +29,8 @@ from service.tracking.batch import (
     BatchGains,
     BatchLimits,
     BatchPathDistance,
+    BatchPlannedPath,
+    BatchReference,
     BoolArray,
     IntArray,
     apply_limits,
@@ -44,8 +46,9 @@ from service.tracking.control import (
     DiscretePathController,
     NeurodynamicController,
 )
+from service.tracking.geometry import Polyline
 from service.tracking.limits import RoverLimits
-from service.tracking.paths import Reference, reference_path
+from service.tracking.paths import PlannedWaypointPath, Reference, reference_path
 from service.tracking.types import Pose2D
 from sim.plant import PlantParams
 from sim.scenario import STOPPED_MPS, STOPPED_RADPS, Scenario
@@ -250,19 +253,91 @@ _FIGURES = ("steps", "end_t", "max_dv", "max_dw", "peak_a", "peak_aa", "peak_j",
             "rest_y")
 
 
-def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], None] | None,
+def run_batches(runs: Sequence[BatchRun], on_progress: Callable[[int, int], None] | None = None,
+                should_stop: Callable[[], bool] | None = None) -> list[BatchResult]:
+    """Several batch runs of one rover (the same step, goal tolerance, pose source, wheels and
+    controller law; each its own reference, start, duration and candidates) advanced in one lock
+    step: each result is what :func:`run_batch` gives for that run alone, and the cost of a step is
+    paid once for all of them. Runs on planned paths share the step; runs on other references
+    (section V's path, trajectories) are run one after another."""
+    if not runs:
+        return []
+    first = runs[0]
+    shared = all(isinstance(r.reference, PlannedWaypointPath) for r in runs) and all(
+        (r.dt_s, r.goal_tolerance_m, r.odometry, r.gains.kind, r.limits.wheel_radius_m, r.limits.track_width_m,
+         r.plant.wheel_radius_m, r.plant.track_width_m)
+        == (first.dt_s, first.goal_tolerance_m, first.odometry, first.gains.kind, first.limits.wheel_radius_m,
+            first.limits.track_width_m, first.plant.wheel_radius_m, first.plant.track_width_m) for r in runs)
+    if len(runs) == 1 or not shared:
+        results = []
+        for r in runs:
+            results.append(run_batch(r, on_progress=on_progress, should_stop=should_stop))
+            if should_stop is not None and should_stop():
+                break
+        return results
+    with np.errstate(all="ignore"):
+        merged = _run_batch(runs, False, on_progress, should_stop)
+    results, start = [], 0
+    for r in runs:
+        rows = slice(start, start + r.gains.n)
+        start += r.gains.n
+        part: dict[str, Any] = {name: value[rows] for name, value in vars(merged).items()
+                                if name not in ("trace", "candidate_steps")}
+        results.append(BatchResult(**part, candidate_steps=int(merged.steps[rows].sum())))
+    return results
+
+
+def _concatenate(runs: Sequence[BatchRun]) -> tuple[BatchGains, BatchLimits, BatchPlantParams]:
+    """The candidates of several runs as one batch's rows."""
+    g, lim, p = [r.gains for r in runs], [r.limits for r in runs], [r.plant for r in runs]
+    gains = BatchGains(g[0].kind, *(np.concatenate([getattr(x, name) for x in g])
+                                     for name in ("k2", "k3", "A", "B", "D", "c1", "c2", "c3")))
+    def column(name: str) -> Array:
+        return np.concatenate([getattr(x, name) for x in lim])
+
+    limits = BatchLimits(column("max_speed_mps"), column("max_turn_rate_radps"), column("max_wheel_speed_radps"),
+                         column("max_accel_mps2"), column("max_ang_accel_radps2"), lim[0].wheel_radius_m,
+                         lim[0].track_width_m)
+    plant = BatchPlantParams(p[0].wheel_radius_m, p[0].track_width_m, *(np.concatenate([getattr(x, name) for x in p])
+                             for name in _PLANT_COLUMNS))
+    return gains, limits, plant
+
+
+_PLANT_COLUMNS = ("motor_time_constant_s", "max_wheel_speed_radps", "max_wheel_accel_radps2", "slip_fraction",
+                  "slip_std", "encoder_counts_per_rev", "encoder_noise_rad", "seed")
+
+
+def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: Callable[[int, int], None] | None,
                should_stop: Callable[[], bool] | None) -> BatchResult:
-    n = run.gains.n
-    n_steps = math.floor(run.duration_s / run.dt_s + 1e-9)
-    reference = batch_reference(run.reference, n, run.dt_s, n_steps)
-    path = reference_path(run.reference)
-    distance = BatchPathDistance(path, n) if path is not None else None
-    controller = BatchController(run.gains)
-    limits = run.limits
-    start = run.initial_pose
-    plant = BatchPlant(run.plant, np.full(n, start.x_m), np.full(n, start.y_m), np.full(n, start.theta_rad), n_steps)
-    R, D_w = run.plant.wheel_radius_m, run.plant.track_width_m
-    odo_x, odo_y, odo_theta = np.full(n, start.x_m), np.full(n, start.y_m), np.full(n, start.theta_rad)
+    runs = [runs] if isinstance(runs, BatchRun) else list(runs)
+    run = runs[0]
+    sizes = [r.gains.n for r in runs]
+    n = sum(sizes)
+    which = np.repeat(np.arange(len(runs)), sizes)
+    steps_of_run = [math.floor(r.duration_s / r.dt_s + 1e-9) for r in runs]
+    n_steps = max(steps_of_run)
+    if len(runs) == 1:
+        reference: BatchReference = batch_reference(run.reference, n, run.dt_s, n_steps)
+        path = reference_path(run.reference)
+        distance = BatchPathDistance(path, n) if path is not None else None
+        gains, limits, plant_params = run.gains, run.limits, run.plant
+        last_step = None
+    else:
+        planned = [r.reference for r in runs if isinstance(r.reference, PlannedWaypointPath)]
+        assert len(planned) == len(runs), "merged runs are all on planned paths (run_batches checks)"
+        reference = BatchPlannedPath(planned, n, which)
+        distance = BatchPathDistance([Polyline(r.points) for r in planned], n, which=which)
+        gains, limits, plant_params = _concatenate(runs)
+        last_step = np.array(steps_of_run)[which]
+    goal_x = np.broadcast_to(reference.goal_x_m, (n,)).copy()
+    goal_y = np.broadcast_to(reference.goal_y_m, (n,)).copy()
+    controller = BatchController(gains)
+    start_x = np.array([r.initial_pose.x_m for r in runs])[which]
+    start_y = np.array([r.initial_pose.y_m for r in runs])[which]
+    start_theta = np.array([r.initial_pose.theta_rad for r in runs])[which]
+    plant = BatchPlant(plant_params, start_x, start_y, start_theta, n_steps)
+    R, D_w = plant_params.wheel_radius_m, plant_params.track_width_m
+    odo_x, odo_y, odo_theta = start_x.copy(), start_y.copy(), start_theta.copy()
     last_left, last_right = plant.measured_wheel_positions_rad()
 
     # Per candidate still in the arrays (``index``: which candidate each row is); ``out``: every candidate.
@@ -271,7 +346,7 @@ def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], No
     arrived = np.zeros(n, dtype=bool)
     failed = np.zeros(n, dtype=bool)
     f = {name: np.zeros(n) for name in _FIGURES}
-    f["rest_x"][:], f["rest_y"][:] = start.x_m, start.y_m
+    f["rest_x"][:], f["rest_y"][:] = start_x, start_y
     out = {name: value.copy() for name, value in f.items()}
     v_prev, w_prev = np.zeros(n), np.zeros(n)
     accel_prev = np.zeros(n)
@@ -281,6 +356,8 @@ def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], No
     done_steps = 0
     for k in range(n_steps + 1):
         t_s = k * run.dt_s
+        if last_step is not None:  # a run whose time is up stops counting
+            running &= last_step >= k
         dt_s = 0.0 if last_t is None else t_s - last_t
         if run.odometry:
             left, right = plant.measured_wheel_positions_rad()
@@ -354,12 +431,13 @@ def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], No
             controller.take(rows)
             plant.take(rows)
             limits = limits.take(rows)
+            if last_step is not None:
+                last_step = last_step[rows]
             if distance is not None:
                 distance.take(rows)
     for name, value in f.items():
         out[name][index] = value
     rms = np.sqrt(out["sum_sq"] / out["steps"])
-    goal_x, goal_y = reference.goal_x_m, reference.goal_y_m
     return BatchResult(
         steps=out["steps"], arrived=arrived, failed=failed, end_t_s=out["end_t"], max_dv_per_step_mps=out["max_dv"],
         max_dw_per_step_radps=out["max_dw"], peak_accel_mps2=out["peak_a"], peak_ang_accel_radps2=out["peak_aa"],

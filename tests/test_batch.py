@@ -144,3 +144,69 @@ def test_the_pruned_corner_search_finds_the_scalar_closest_sample() -> None:
             got = batch._closest_sample(index, px, py)
             want = [round(piece.closest_along_m(x, y) / piece.ds_m) for x, y in zip(px, py, strict=True)]
             assert got.tolist() == want
+
+
+def test_runs_merged_into_one_lock_step_give_each_run_alone() -> None:
+    """Three planned paths of different lengths and corner tolerances, each with its own gains,
+    start, duration and plant, in one lock step: every figure of every candidate is the one that
+    run gives alone (the step only shared, nothing mixed between the runs)."""
+    from sim.batch import run_batches
+
+    limits = RoverLimits(max_speed_mps=1.2, max_turn_rate_radps=2.5, max_wheel_speed_radps=15.0,
+                         max_accel_mps2=2.0, max_ang_accel_radps2=6.0, wheel_radius_m=0.1, track_width_m=0.5)
+    demo = load_waypoints(CONFIG_DIR / "paths" / "demo.yaml")
+    routes = [(demo, 0.05, Pose2D(*demo[0], 0.0), 40.0),
+              ([(0.0, 0.0), (4.0, 0.0), (4.0, 4.0), (8.0, 4.0)], 0.2, Pose2D(0.0, 0.0, 0.3), 25.0),
+              ([(0.0, 0.0), (6.0, 0.0)], 0.1, Pose2D(-1.0, 1.0, 2.0), 30.0)]
+
+    def runs() -> list[BatchRun]:
+        made = []
+        for i, (points, tolerance, start, duration_s) in enumerate(routes):
+            n = 3 + i
+            plant = PlantParams(wheel_radius_m=0.1, track_width_m=0.5, motor_time_constant_s=0.05 * (i + 1),
+                                max_wheel_speed_radps=15.0, max_wheel_accel_radps2=25.0, slip_fraction=0.01,
+                                slip_std=0.005, encoder_counts_per_rev=4096, encoder_noise_rad=0.0005, seed=i + 1)
+            made.append(BatchRun(
+                reference=PlannedWaypointPath(points, 1.0, 0.5, ProfileLimits.from_rover(limits, 1.0, 0.05, tolerance)),
+                gains=BatchGains.neuro("discrete", *(np.exp(np.random.default_rng(10 + i).uniform(0.0, 2.0, n))
+                                                     for _ in range(3)), np.full(n, 3.0), np.full(n, 3.0)),
+                limits=batch_limits_of(limits, n), plant=BatchPlantParams.of([plant] * n), initial_pose=start,
+                dt_s=0.01, duration_s=duration_s, goal_tolerance_m=0.05, odometry=True))
+        return made
+
+    merged = run_batches(runs())
+    alone = [run_batch(run) for run in runs()]
+    for one, together in zip(alone, merged, strict=True):
+        assert together.candidate_steps == one.candidate_steps
+        for name, value in vars(one).items():
+            if isinstance(value, np.ndarray):
+                np.testing.assert_array_equal(getattr(together, name), value, err_msg=name)
+    assert len({int(r.steps.max()) for r in alone}) == 3  # three runs of different lengths
+
+
+def test_the_anchored_path_distance_is_the_scalar_trackers_for_walks_that_wander_and_jump() -> None:
+    """The distance to the path measures only a row's anchored segments while it cannot have
+    left them: for points that creep along, wander off, jump across a self-crossing path and sit
+    still, each step's distance and closest point are the scalar PathTracker's."""
+    from service.tracking.batch import BatchPathDistance
+    from service.tracking.geometry import PathTracker, Polyline
+    from service.tune import figure_eight_points
+
+    path = Polyline(figure_eight_points())
+    rng = np.random.default_rng(7)
+    n, steps = 40, 400
+    s0 = rng.uniform(0.0, path.length_m, n)
+    points = np.array([path.point_at(s)[:2] for s in s0])
+    speed = rng.uniform(0.0, 0.03, n)  # some sit still
+    batch = BatchPathDistance(path, n)
+    trackers = [PathTracker(path) for _ in range(n)]
+    for k in range(steps):
+        heading = rng.uniform(-math.pi, math.pi, n)
+        points = points + speed[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=1)
+        if k % 97 == 50:  # a jump of a metre or two for some rows
+            points[::5] += rng.normal(0.0, 1.5, (len(points[::5]), 2))
+        got = batch.distance(points[:, 0].copy(), points[:, 1].copy())
+        for i, tracker in enumerate(trackers):
+            projection = tracker.project(float(points[i, 0]), float(points[i, 1]))
+            assert got[i] == pytest.approx(abs(projection.distance_m), abs=1e-12), (k, i)
+            assert batch.s_m[i] == pytest.approx(projection.s_m, abs=1e-12), (k, i)

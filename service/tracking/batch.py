@@ -12,6 +12,7 @@ The lock-step runner that drives this against a batched plant is :mod:`sim.batch
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal, Protocol
 
@@ -227,8 +228,9 @@ class BatchDesired:
 
 
 class BatchReference(Protocol):
-    goal_x_m: float
-    goal_y_m: float
+    #: The goal: one for every candidate, or one each.
+    goal_x_m: float | Array
+    goal_y_m: float | Array
 
     def sample(self, k: int, t_s: float, dt_s: float, x_m: Array, y_m: Array) -> BatchDesired:
         """The desired state of step ``k`` (time ``t_s``, ``dt_s`` since the last) for every candidate."""
@@ -253,7 +255,8 @@ class BatchTrajectory:
         self._table = np.array(rows)
         self._n = n
         goal = reference.goal
-        self.goal_x_m, self.goal_y_m = goal.x_m, goal.y_m
+        self.goal_x_m: float | Array = goal.x_m
+        self.goal_y_m: float | Array = goal.y_m
 
     def take(self, rows: IntArray) -> None:
         self._n = int(rows.size)
@@ -288,7 +291,8 @@ class BatchWaypointPath:
         self.v0_mps, self.tau_s, self.tau2_m = reference.v0_mps, reference.tau_s, reference.tau2_m
         self.end_snap_m = reference.END_SNAP_M
         goal = reference.goal
-        self.goal_x_m, self.goal_y_m = goal.x_m, goal.y_m
+        self.goal_x_m: float | Array = goal.x_m
+        self.goal_y_m: float | Array = goal.y_m
         self.s_d_m = np.zeros(n)
         self.s_robot_m = np.zeros(n)
         self._robot_segment = np.zeros(n, dtype=np.int64)
@@ -350,12 +354,32 @@ class BatchPlannedPath:
     direction), so each step is a few gathers over the candidates wherever each one is on the path,
     never a loop over the pieces between the first and the last candidate."""
 
-    def __init__(self, reference: PlannedWaypointPath, n: int) -> None:
-        pieces = reference.pieces
+    def __init__(self, reference: PlannedWaypointPath | Sequence[PlannedWaypointPath], n: int,
+                 which: IntArray | None = None) -> None:
+        """One reference for every candidate; or several (one rover: the same limits, lag and
+        ramps), candidate ``i`` on ``reference[which[i]]``."""
+        references = [reference] if isinstance(reference, PlannedWaypointPath) else list(reference)
+        first = references[0]
+        for other in references[1:]:
+            if (other.limits.max_accel_mps2, other.limits.actuator_lag_s, other.limits.speed_smoothing_s,
+                    other.tau_s, other.free_lead_m, other.max_lead_m) != (
+                    first.limits.max_accel_mps2, first.limits.actuator_lag_s, first.limits.speed_smoothing_s,
+                    first.tau_s, first.free_lead_m, first.max_lead_m):
+                raise ValueError("batch planned path: the references of one batch need the same acceleration, "
+                                 "lag, speed smoothing, start ramp and lead")
+        pieces = [p for r in references for p in r.pieces]
         self._pieces = pieces
+        counts = [len(r.pieces) for r in references]
+        self._ref_base = np.array([sum(counts[:i]) for i in range(len(counts))], dtype=np.int64)
+        self._ref_top = self._ref_base + np.array(counts, dtype=np.int64) - 1
+        self._ref_length = np.array([r.smooth_length_m for r in references])
+        #: Each reference's arc length is shifted apart from the others' for the searches.
+        self._ref_shift = np.concatenate([[0.0], np.cumsum(self._ref_length + 1.0)[:-1]])
+        self._multi = len(references) > 1
         self._s_start = np.array([p.s_start_m for p in pieces])
         self._s_end = np.array([p.s_end_m for p in pieces])
-        self._caps = np.array(reference.caps_mps)
+        self._caps = np.array([c for r in references for c in r.caps_mps])
+        self._s_start_shifted = self._s_start + np.repeat(self._ref_shift, counts)
         self._is_corner = np.array([isinstance(p, CornerPiece) for p in pieces])
         self._corner_xy: list[tuple[Array, Array] | None] = []
         # The samples of every piece in one table (a straight: two placeholders, never read for it),
@@ -385,27 +409,65 @@ class BatchPlannedPath:
             np.ascontiguousarray(c) for c in np.array(straight).T)
         self._offset, self._count = np.array(offset, dtype=np.int64), np.array(count, dtype=np.int64)
         self._ds, self._length = np.array(ds), np.array(length)
-        self.limits = reference.limits
-        self.length_m = reference.smooth_length_m
+        self.limits = first.limits
+        self.length_m = first.smooth_length_m
         self._block_cache: dict[int, tuple[Array, Array, Array]] = {}
         self._blocks_table()
-        self._speed_table()
-        self.tau_s = reference.tau_s
-        self.free_lead_m, self.max_lead_m = reference.free_lead_m, reference.max_lead_m
-        self.end_snap_m = reference.END_SNAP_M
-        goal = reference.goal
-        self.goal_x_m, self.goal_y_m = goal.x_m, goal.y_m
+        tables = [self._speed_table(r.smooth_length_m, int(base), int(top))
+                  for r, base, top in zip(references, self._ref_base, self._ref_top, strict=True)]
+        # One table for all: each reference's intervals, then a placeholder row for the gap to the next.
+        width = max(t[1].shape[1] for t in tables)
+        rows: list[IntArray] = []
+        for _, table in tables:
+            rows += [np.pad(table, ((0, 0), (0, width - table.shape[1])), mode="edge"),
+                     table[:1, :1].repeat(width, 1)]
+        self._speed_pieces = np.concatenate(rows)
+        self._speed_bounds = np.concatenate([t[0] for t in tables])
+        self._speed_bounds_shifted = self._speed_bounds + np.repeat(self._ref_shift, [t[0].size for t in tables])
+        sizes = [t[0].size for t in tables]
+        self._ref_interval_lo = np.array([sum(sizes[:i]) for i in range(len(tables))], dtype=np.int64)
+        self._ref_interval_hi = self._ref_interval_lo + np.array(sizes, dtype=np.int64) - 2
+        self.tau_s = first.tau_s
+        self.free_lead_m, self.max_lead_m = first.free_lead_m, first.max_lead_m
+        self.end_snap_m = first.END_SNAP_M
+        goals = [r.goal for r in references]
+        which = np.zeros(n, dtype=np.int64) if which is None else np.asarray(which, dtype=np.int64)
+        self._which = which
+        self.goal_x_m: float | Array = np.array([g.x_m for g in goals])[which] if self._multi else goals[0].x_m
+        self.goal_y_m: float | Array = np.array([g.y_m for g in goals])[which] if self._multi else goals[0].y_m
+        self._rows_of_reference()
         self.s_d_m = np.zeros(n)
         self.s_robot_m = np.zeros(n)
-        self._robot_piece = np.zeros(n, dtype=np.int64)
+        self._robot_piece = self._base.copy()
         self._v_r = np.zeros(n)
+
+    def _rows_of_reference(self) -> None:
+        """Each row's reference's figures (scalars for one reference)."""
+        if not self._multi:
+            self._base = np.zeros(self._which.size, dtype=np.int64)
+            self._top: int | IntArray = len(self._pieces) - 1
+            self._shift: float | Array = 0.0
+            self._len_row: float | Array = self.length_m
+            self._interval_lo: int | IntArray = 0
+            self._interval_hi: int | IntArray = self._speed_bounds.size - 2
+            return
+        w = self._which
+        self._base, self._top = self._ref_base[w], self._ref_top[w]
+        self._shift, self._len_row = self._ref_shift[w], self._ref_length[w]
+        self._interval_lo, self._interval_hi = self._ref_interval_lo[w], self._ref_interval_hi[w]
 
     def take(self, rows: IntArray) -> None:
         self.s_d_m, self.s_robot_m = self.s_d_m[rows], self.s_robot_m[rows]
         self._robot_piece, self._v_r = self._robot_piece[rows], self._v_r[rows]
+        self._which = self._which[rows]
+        if self._multi:
+            self.goal_x_m, self.goal_y_m = np.asarray(self.goal_x_m)[rows], np.asarray(self.goal_y_m)[rows]
+        self._rows_of_reference()
 
     def _piece_of(self, s_m: Array) -> IntArray:
-        return np.clip(np.searchsorted(self._s_start, s_m, side="right") - 1, 0, len(self._pieces) - 1)
+        if not self._multi:
+            return np.clip(np.searchsorted(self._s_start, s_m, side="right") - 1, 0, len(self._pieces) - 1)
+        return _search_rows(self._s_start, self._s_start_shifted, s_m, self._shift, self._base, self._top)
 
     def _corner_point(self, index: IntArray, along: Array) -> tuple[IntArray, Array]:
         """Where ``along`` falls among each row's corner samples: the flat index of the sample
@@ -418,7 +480,7 @@ class BatchPlannedPath:
                        want_kappa: bool = True) -> tuple[Array, Array, Array, Array]:
         """``(x, y, theta, kappa)`` on the smoothed path at ``s_m`` (clamped); what is not wanted
         is left empty."""
-        s_m = np.minimum(np.maximum(s_m, 0.0), self.length_m)
+        s_m = np.minimum(np.maximum(s_m, 0.0), self._len_row)
         index = self._piece_of(s_m)
         along = s_m - self._s_start[index]
         g, f = self._corner_point(index, along)
@@ -441,9 +503,8 @@ class BatchPlannedPath:
         last = np.maximum(self._piece_of(self.s_d_m), first)
         best_sq = np.full(x.shape, np.inf)
         best_s, best_index = self.s_robot_m.copy(), first.copy()
-        n_pieces = len(self._pieces)
         for step in range(int((last - first).max()) + 1):
-            index = np.minimum(first + step, n_pieces - 1)
+            index = np.minimum(first + step, self._top)
             valid = first + step <= last
             corner = valid & self._is_corner[index]
             straight = valid & ~self._is_corner[index]
@@ -530,32 +591,32 @@ class BatchPlannedPath:
         pieces = np.full(px.shape, index, dtype=np.int64)
         return np.asarray(self._closest_samples(pieces, px, py) - self._offset[index], dtype=np.int64)
 
-    def _speed_table(self) -> None:
+    def _speed_table(self, length_m: float, base: int, top: int) -> tuple[Array, IntArray]:
         """Which pieces can set the planned speed, per short interval of arc length: a piece's
         braking, cap or accelerating curve is monotonic between the pieces' ends, so its least
         and greatest over an interval are at the interval's ends; a piece whose least is above
         another's greatest (or the stop's) never sets the speed there and is left out. The
         minimum over the rest is the minimum over all: exact."""
         a, lag = self.limits.max_accel_mps2, self.limits.actuator_lag_s
-        ends = np.concatenate([self._s_start, self._s_end, [0.0, self.length_m],
-                               np.linspace(0.0, self.length_m, int(self.length_m / _SPEED_INTERVAL_M) + 2)])
-        bounds = np.unique(np.clip(ends, 0.0, self.length_m))
+        s_start, s_end, caps = self._s_start[base:top + 1], self._s_end[base:top + 1], self._caps[base:top + 1]
+        ends = np.concatenate([s_start, s_end, [0.0, length_m],
+                               np.linspace(0.0, length_m, int(length_m / _SPEED_INTERVAL_M) + 2)])
+        bounds = np.unique(np.clip(ends, 0.0, length_m))
         if bounds.size < 2:
-            bounds = np.array([0.0, self.length_m])
+            bounds = np.array([0.0, length_m])
         lo_s, hi_s = bounds[:-1], bounds[1:]
         mid = 0.5 * (lo_s + hi_s)
 
         def limit(s: Array, case_s: Array) -> Array:  # (intervals, pieces), each piece's curve by its case
             s, case_s = s[:, None], case_s[:, None]
-            behind = self._s_end <= case_s
-            inside = ~behind & (self._s_start <= case_s)
-            return np.where(behind, _accelerating_speed(s - self._s_end, self._caps, a),
-                            np.where(inside, self._caps, _braking_speed(self._s_start - s, self._caps, a, lag)))
+            behind = s_end <= case_s
+            inside = ~behind & (s_start <= case_s)
+            return np.where(behind, _accelerating_speed(s - s_end, caps, a),
+                            np.where(inside, caps, _braking_speed(s_start - s, caps, a, lag)))
 
         at_lo, at_hi = limit(lo_s, mid), limit(hi_s, mid)
         least, greatest = np.minimum(at_lo, at_hi), np.maximum(at_lo, at_hi)
-        stop = np.maximum(_braking_speed(self.length_m - lo_s, 0.0, a, lag),
-                          _braking_speed(self.length_m - hi_s, 0.0, a, lag))
+        stop = np.maximum(_braking_speed(length_m - lo_s, 0.0, a, lag), _braking_speed(length_m - hi_s, 0.0, a, lag))
         ceiling = np.minimum(stop, greatest.min(axis=1))
         with np.errstate(invalid="ignore"):
             keep = ~(least > ceiling[:, None] * (1.0 + 1e-9) + 1e-9)
@@ -564,24 +625,35 @@ class BatchPlannedPath:
         table = np.empty((keep.shape[0], width), dtype=np.int64)
         for row, kept in enumerate(keep):
             ids = np.flatnonzero(kept)
-            table[row, :ids.size], table[row, ids.size:] = ids, ids[0]
-        self._speed_bounds, self._speed_pieces = bounds, table
+            table[row, :ids.size], table[row, ids.size:] = ids + base, ids[0] + base
+        return bounds, table
 
     def planned_speed(self, s_m: Array) -> Array:
         """:func:`service.tracking.speed_profile.planned_speed_mps` per candidate (only the pieces
-        that can set it about each ``s_m``: see :meth:`_speed_table`)."""
+        that can set it about each ``s_m``: see :meth:`_speed_table`). With several references,
+        ``s_m`` has a value per candidate."""
+        return self._planned_speed(s_m, self._shift, self._len_row, self._base, self._top, self._interval_lo,
+                                   self._interval_hi)
+
+    def _planned_speed(self, s_m: Array, shift: float | Array, length: float | Array, base: int | IntArray,
+                       top: int | IntArray, lo: int | IntArray, hi: int | IntArray) -> Array:
         a, lag = self.limits.max_accel_mps2, self.limits.actuator_lag_s
-        speed = _braking_speed(self.length_m - s_m, 0.0, a, lag)
-        bounds = self._speed_bounds
-        interval = np.clip(np.searchsorted(bounds, s_m, side="right") - 1, 0, bounds.size - 2)
-        on_path = (s_m >= 0.0) & (s_m <= self.length_m)
+        speed = _braking_speed(length - s_m, 0.0, a, lag)
+        if self._multi:
+            interval = _search_rows(self._speed_bounds, self._speed_bounds_shifted, s_m, shift, lo, hi)
+        else:
+            interval = np.clip(np.searchsorted(self._speed_bounds, s_m, side="right") - 1, lo, hi)
         candidates = self._speed_pieces[interval]
         for column in range(candidates.shape[1]):
             speed = np.minimum(speed, self._piece_limit(candidates[:, column], s_m, a, lag))
-        if not on_path.all():  # off the path (never while tracking): every piece
+        on_path = (s_m >= 0.0) & (s_m <= length)
+        if not on_path.all():  # off the path (never while tracking): every piece of its reference
             off = np.flatnonzero(~on_path)
+            base_off, top_off = np.broadcast_to(base, s_m.shape)[off], np.broadcast_to(top, s_m.shape)[off]
             for j in range(len(self._pieces)):
-                speed[off] = np.minimum(speed[off], self._piece_limit(np.full(off.size, j), s_m[off], a, lag))
+                mine = (j >= base_off) & (j <= top_off)
+                limit = self._piece_limit(np.full(off.size, j), s_m[off], a, lag)
+                speed[off] = np.where(mine, np.minimum(speed[off], limit), speed[off])
         return np.maximum(speed, 0.0)
 
     def _piece_limit(self, j: IntArray, s_m: Array, a: float, lag: float) -> Array:
@@ -592,7 +664,7 @@ class BatchPlannedPath:
                         np.where(inside, cap, _braking_speed(s_start - s_m, cap, a, lag)))
 
     def sample(self, k: int, t_s: float, dt_s: float, x_m: Array, y_m: Array) -> BatchDesired:
-        length = self.length_m
+        length = self._len_row
         self.s_d_m = np.minimum(length, self.s_d_m + self._v_r * dt_s)
         self._project_robot(x_m, y_m)
         self.s_d_m = np.minimum(np.minimum(np.maximum(self.s_d_m, self.s_robot_m), self.s_robot_m + self.max_lead_m),
@@ -604,9 +676,13 @@ class BatchPlannedPath:
         ahead_m = np.minimum(self.s_d_m + self._v_r * smoothing_s, length)
         free, most = self.free_lead_m, self.max_lead_m
         lead_factor = np.where(lead <= free, 1.0, np.where(lead >= most, 0.0, (most - lead) / (most - free)))
-        n = ahead_m.size
-        both = self.planned_speed(np.concatenate([ahead_m, self.s_d_m]))
-        target = np.minimum(both[:n], both[n:]) * _start_ramp(t_s, self.tau_s) * lead_factor
+        if self._multi:
+            planned = np.minimum(self.planned_speed(ahead_m), self.planned_speed(self.s_d_m))
+        else:  # (one call for both: the reference's figures are the same for every row)
+            n = ahead_m.size
+            both = self.planned_speed(np.concatenate([ahead_m, self.s_d_m]))
+            planned = np.minimum(both[:n], both[n:])
+        target = planned * _start_ramp(t_s, self.tau_s) * lead_factor
         if smoothing_s <= 0.0:
             self._v_r = target
         else:
@@ -615,6 +691,26 @@ class BatchPlannedPath:
                                              want_pose=False)
         x, y, th, _ = self._pose_kappa_at(self.s_d_m, want_kappa=False)
         return BatchDesired(x, y, th, self._v_r, self._v_r * kappa, self.s_d_m >= length)
+
+
+def _search_rows(starts: Array, shifted_starts: Array, s_m: Array, shift: float | Array, lo: int | IntArray,
+                 hi: int | IntArray) -> IntArray:
+    """Per row, the last index ``i`` in ``lo..hi`` with ``starts[i] <= s`` (``lo`` if none): what
+    ``np.searchsorted(starts, s, side="right") - 1`` gives within each row's own run of ``starts``.
+    Searched among the shifted values (each reference's run of arc length apart from the others');
+    the comparisons on the unshifted ones then settle a row that the shift's rounding put one off."""
+    index = np.minimum(np.maximum(np.searchsorted(shifted_starts, s_m + shift, side="right") - 1, lo), hi)
+    while True:
+        back = (index > lo) & (starts[index] > s_m)
+        if not back.any():
+            break
+        index = index - back
+    while True:
+        on = (index < hi) & (starts[np.minimum(index + 1, hi)] <= s_m)
+        if not on.any():
+            break
+        index = index + on
+    return np.asarray(index, dtype=np.int64)
 
 
 def _braking_speed(distance_m: Array, v_end_mps: float | Array, accel_mps2: float, lag_s: float) -> Array:
@@ -647,47 +743,112 @@ def batch_reference(reference: Reference, n: int, dt_s: float, n_steps: int) -> 
 
 class BatchPathDistance:
     """Each candidate's distance to a polyline, searched within ``window_m`` of arc length about
-    its last closest point (after a first global search), as :class:`PathTracker` does."""
+    its last closest point (after a first global search), as :class:`PathTracker` does. Several
+    polylines: candidate ``i`` measured against ``path[which[i]]``."""
 
-    def __init__(self, path: Polyline, n: int, window_m: float = 3.0) -> None:
-        self._ax = np.array([p[0] for p in path.points[:-1]])
-        self._ay = np.array([p[1] for p in path.points[:-1]])
-        self._ux = np.cos(np.array(path.headings_rad))
-        self._uy = np.sin(np.array(path.headings_rad))
-        self._len = np.array(path.lengths_m)
-        self._start = np.array(path.starts_m)
+    def __init__(self, path: Polyline | Sequence[Polyline], n: int, window_m: float = 3.0,
+                 which: IntArray | None = None) -> None:
+        paths = [path] if isinstance(path, Polyline) else list(path)
+        self._ax = np.array([p[0] for q in paths for p in q.points[:-1]])
+        self._ay = np.array([p[1] for q in paths for p in q.points[:-1]])
+        headings = np.array([h for q in paths for h in q.headings_rad])
+        self._ux, self._uy = np.cos(headings), np.sin(headings)
+        self._len = np.array([length for q in paths for length in q.lengths_m])
+        self._start = np.array([start for q in paths for start in q.starts_m])
+        counts = [len(q.lengths_m) for q in paths]
+        self._ref_base = np.array([sum(counts[:i]) for i in range(len(paths))], dtype=np.int64)
+        self._ref_top = self._ref_base + np.array(counts, dtype=np.int64) - 1
+        self._ref_shift = np.concatenate([[0.0], np.cumsum(np.array([q.length_m for q in paths]) + 1.0)[:-1]])
+        self._start_shifted = self._start + np.repeat(self._ref_shift, counts)
+        self._multi = len(paths) > 1
+        self._which = np.zeros(n, dtype=np.int64) if which is None else np.asarray(which, dtype=np.int64)
         self.window_m = window_m
         self.s_m = np.zeros(n)
         self._first = True
+        # Set by the first search (see distance()).
+        self._anchor: IntArray = np.zeros(n, dtype=np.int64)
+        self._span: IntArray = np.zeros((n, 2), dtype=np.int64)
+        self._margin_m, self._moved_m, self._x, self._y = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
 
     def take(self, rows: IntArray) -> None:
         self.s_m = self.s_m[rows]
+        self._which = self._which[rows]
+        if not self._first:
+            self._anchor, self._margin_m, self._moved_m = self._anchor[rows], self._margin_m[rows], self._moved_m[rows]
+            self._span, self._x, self._y = self._span[rows], self._x[rows], self._y[rows]
 
     def _segment_of(self, s_m: Array) -> IntArray:
-        return np.clip(np.searchsorted(self._start, s_m, side="right") - 1, 0, self._len.size - 1)
+        if not self._multi:
+            return np.clip(np.searchsorted(self._start, s_m, side="right") - 1, 0, self._len.size - 1)
+        w = self._which
+        return _search_rows(self._start, self._start_shifted, s_m, self._ref_shift[w], self._ref_base[w],
+                            self._ref_top[w])
 
-    def distance(self, x: Array, y: Array) -> Array:
-        """The unsigned distance of each ``(x, y)`` to the path; moves each closest point on."""
-        if self._first:
-            first = np.zeros(x.shape, dtype=np.int64)
-            last = np.full(x.shape, self._len.size - 1, dtype=np.int64)
-            self._first = False
-        else:
-            first, last = self._segment_of(self.s_m - self.window_m), self._segment_of(self.s_m + self.window_m)
-        # Each candidate's own span of segments, (N, K): the first smallest wins, as in the scalar loop.
-        width = int((last - first).max()) + 1
-        index = first[:, None] + np.arange(width)
-        outside = index > last[:, None]
-        index = np.minimum(index, self._len.size - 1)
+    def _distances_sq(self, x: Array, y: Array, index: IntArray) -> tuple[Array, Array]:
+        """The squared distance of each row's point to the segments ``index`` (N, K), and where
+        along each the closest point is."""
         ax, ay, ux, uy = self._ax[index], self._ay[index], self._ux[index], self._uy[index]
         rel_x, rel_y = x[:, None] - ax, y[:, None] - ay
         along = np.minimum(np.maximum(rel_x * ux + rel_y * uy, 0.0), self._len[index])
         dx, dy = rel_x - along * ux, rel_y - along * uy
-        distance_sq = dx * dx + dy * dy
-        distance_sq[outside] = np.inf
-        best = np.argmin(distance_sq, axis=1)
+        return dx * dx + dy * dy, along
+
+    def distance(self, x: Array, y: Array) -> Array:
+        """The unsigned distance of each ``(x, y)`` to the path; moves each closest point on.
+
+        Exact, and mostly cheap: after a search of a row's whole window, the row is anchored at
+        the closest segment, with the margin by which every segment of the window but the anchor
+        and its two neighbours is farther. A point that moves by ``d`` changes each distance by at
+        most ``d``: until the row has moved by half that margin in all (and while its window keeps
+        the same segments), its closest segment is among those three, and only they are measured."""
+        if self._first:
+            first, last = self._ref_base[self._which], self._ref_top[self._which]
+            full = np.ones(x.shape, dtype=bool)
+            self._first = False
+            self._anchor, self._margin_m = first.copy(), np.zeros(x.shape)
+            self._moved_m, self._span = np.zeros(x.shape), np.stack([first, last], axis=1)
+        else:
+            first, last = self._segment_of(self.s_m - self.window_m), self._segment_of(self.s_m + self.window_m)
+            self._moved_m += np.hypot(x - self._x, y - self._y)
+            full = ~(2.0 * self._moved_m + 1e-12 < self._margin_m)
+            full |= (first != self._span[:, 0]) | (last != self._span[:, 1])
+            self._span = np.stack([first, last], axis=1)
+        self._x, self._y = x.copy(), y.copy()
         rows = np.arange(x.size)
-        best_sq = distance_sq[rows, best]
-        best_s = self._start[index[rows, best]] + along[rows, best]
+        best_sq: Array = np.empty(x.shape)
+        best_s: Array = np.empty(x.shape)
+        # The anchored rows: the anchor and its neighbours within the window, in order (the first smallest wins).
+        near = np.flatnonzero(~full)
+        if near.size:
+            index = self._anchor[near, None] + np.arange(-1, 2)
+            outside = (index < first[near, None]) | (index > last[near, None])
+            index = np.minimum(np.maximum(index, 0), self._len.size - 1)
+            distance_sq, along = self._distances_sq(x[near], y[near], index)
+            distance_sq[outside] = np.inf
+            best = np.argmin(distance_sq, axis=1)
+            r = rows[:near.size]
+            best_sq[near] = distance_sq[r, best]
+            best_s[near] = self._start[index[r, best]] + along[r, best]
+        # The others: each row's whole span of segments, (N, K), then anchored anew.
+        again = np.flatnonzero(full)
+        if again.size:
+            f, l_ = first[again], last[again]
+            width = int((l_ - f).max()) + 1
+            index = f[:, None] + np.arange(width)
+            outside = index > l_[:, None]
+            index = np.minimum(index, self._len.size - 1)
+            distance_sq, along = self._distances_sq(x[again], y[again], index)
+            distance_sq[outside] = np.inf
+            best = np.argmin(distance_sq, axis=1)
+            r = rows[:again.size]
+            best_sq[again] = distance_sq[r, best]
+            best_s[again] = self._start[index[r, best]] + along[r, best]
+            anchor = index[r, best]
+            self._anchor[again] = anchor
+            neighbour = np.abs(index - anchor[:, None]) <= 1
+            others = np.where(neighbour | outside, np.inf, distance_sq).min(axis=1)
+            with np.errstate(invalid="ignore"):
+                self._margin_m[again] = np.sqrt(others) - np.sqrt(best_sq[again])
+            self._moved_m[again] = 0.0
         self.s_m = best_s
         return np.asarray(np.sqrt(best_sq), dtype=np.float64)
