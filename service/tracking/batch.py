@@ -296,20 +296,25 @@ class BatchWaypointPath:
         self.s_d_m = np.zeros(n)
         self.s_robot_m = np.zeros(n)
         self._robot_segment = np.zeros(n, dtype=np.int64)
+        self._d_segment = np.zeros(n, dtype=np.int64)  # the desired point's, walked on from step to step
         self._v_r = np.zeros(n)
 
     def take(self, rows: IntArray) -> None:
         self.s_d_m, self.s_robot_m = self.s_d_m[rows], self.s_robot_m[rows]
         self._robot_segment, self._v_r = self._robot_segment[rows], self._v_r[rows]
+        self._d_segment = self._d_segment[rows]
 
-    def _segment_of(self, s_m: Array) -> IntArray:
+    def _segment_of(self, s_m: Array, hint: IntArray | None = None) -> IntArray:
+        if hint is not None:
+            return _settle(self._start, s_m, hint, 0, self._len.size - 1)
         return np.maximum(np.searchsorted(self._start, s_m, side="right") - 1, 0)
 
     def _project_robot(self, x: Array, y: Array) -> None:
         """Each robot's closest point, from its last segment on to its desired point's, in order
         (the first closest wins): a few segments per candidate wherever each one is."""
         first = self._robot_segment
-        last = np.maximum(self._segment_of(self.s_d_m), first)
+        self._d_segment = self._segment_of(self.s_d_m, self._d_segment)
+        last = np.maximum(self._d_segment, first)
         best_sq = np.full(x.shape, np.inf)
         best_s, best_index = self.s_robot_m.copy(), first.copy()
         top = self._len.size - 1
@@ -325,9 +330,9 @@ class BatchWaypointPath:
             best_index = np.where(better, index, best_index)
         self.s_robot_m, self._robot_segment = best_s, best_index
 
-    def pose_at(self, s_m: Array) -> tuple[Array, Array, Array]:
+    def pose_at(self, s_m: Array, hint: IntArray | None = None) -> tuple[Array, Array, Array]:
         s_m = np.minimum(np.maximum(s_m, 0.0), self.length_m)
-        index = self._segment_of(s_m)
+        index = self._segment_of(s_m, hint)
         along = np.minimum(s_m - self._start[index], self._len[index])
         return (self._ax[index] + along * self._ux[index], self._ay[index] + along * self._uy[index],
                 self._heading[index])
@@ -341,7 +346,7 @@ class BatchWaypointPath:
         stop = (1.0 - np.exp(-np.maximum(length - self.s_robot_m, 0.0) / self.tau2_m) if self.tau2_m > 0.0
                 else np.ones_like(x_m))
         self._v_r = self.v0_mps * _start_ramp(t_s, self.tau_s) * stop
-        x, y, th = self.pose_at(self.s_d_m)
+        x, y, th = self.pose_at(self.s_d_m, self._d_segment)
         return BatchDesired(x, y, th, self._v_r, np.zeros_like(x_m), self.s_d_m >= length)
 
 
@@ -440,6 +445,9 @@ class BatchPlannedPath:
         self.s_robot_m = np.zeros(n)
         self._robot_piece = self._base.copy()
         self._v_r = np.zeros(n)
+        # The desired point's piece and speed interval, walked on from step to step.
+        self._d_piece = self._base.copy()
+        self._d_interval = np.broadcast_to(self._interval_lo, (n,)).copy()
 
     def _rows_of_reference(self) -> None:
         """Each row's reference's figures (scalars for one reference)."""
@@ -459,12 +467,15 @@ class BatchPlannedPath:
     def take(self, rows: IntArray) -> None:
         self.s_d_m, self.s_robot_m = self.s_d_m[rows], self.s_robot_m[rows]
         self._robot_piece, self._v_r = self._robot_piece[rows], self._v_r[rows]
+        self._d_piece, self._d_interval = self._d_piece[rows], self._d_interval[rows]
         self._which = self._which[rows]
         if self._multi:
             self.goal_x_m, self.goal_y_m = np.asarray(self.goal_x_m)[rows], np.asarray(self.goal_y_m)[rows]
         self._rows_of_reference()
 
-    def _piece_of(self, s_m: Array) -> IntArray:
+    def _piece_of(self, s_m: Array, hint: IntArray | None = None) -> IntArray:
+        if hint is not None:
+            return _settle(self._s_start, s_m, hint, self._base, self._top)
         if not self._multi:
             return np.clip(np.searchsorted(self._s_start, s_m, side="right") - 1, 0, len(self._pieces) - 1)
         return _search_rows(self._s_start, self._s_start_shifted, s_m, self._shift, self._base, self._top)
@@ -476,12 +487,12 @@ class BatchPlannedPath:
         j = np.minimum(position.astype(np.int64), self._count[index] - 2)
         return self._offset[index] + j, position - j
 
-    def _pose_kappa_at(self, s_m: Array, want_pose: bool = True,
-                       want_kappa: bool = True) -> tuple[Array, Array, Array, Array]:
+    def _pose_kappa_at(self, s_m: Array, want_pose: bool = True, want_kappa: bool = True,
+                       hint: IntArray | None = None) -> tuple[Array, Array, Array, Array]:
         """``(x, y, theta, kappa)`` on the smoothed path at ``s_m`` (clamped); what is not wanted
-        is left empty."""
+        is left empty. ``hint``: a piece near each row's (found faster from there)."""
         s_m = np.minimum(np.maximum(s_m, 0.0), self._len_row)
-        index = self._piece_of(s_m)
+        index = self._piece_of(s_m, hint)
         along = s_m - self._s_start[index]
         g, f = self._corner_point(index, along)
         corner = self._is_corner[index]
@@ -500,7 +511,7 @@ class BatchPlannedPath:
         """Each robot's closest point, searched from its last piece on to its desired point's, in
         order (the first closest wins), as the scalar path does."""
         first = self._robot_piece
-        last = np.maximum(self._piece_of(self.s_d_m), first)
+        last = np.maximum(self._piece_of(self.s_d_m, self._d_piece), first)
         best_sq = np.full(x.shape, np.inf)
         best_s, best_index = self.s_robot_m.copy(), first.copy()
         for step in range(int((last - first).max()) + 1):
@@ -636,10 +647,13 @@ class BatchPlannedPath:
                                    self._interval_hi)
 
     def _planned_speed(self, s_m: Array, shift: float | Array, length: float | Array, base: int | IntArray,
-                       top: int | IntArray, lo: int | IntArray, hi: int | IntArray) -> Array:
+                       top: int | IntArray, lo: int | IntArray, hi: int | IntArray,
+                       hint: IntArray | None = None) -> Array:
         a, lag = self.limits.max_accel_mps2, self.limits.actuator_lag_s
         speed = _braking_speed(length - s_m, 0.0, a, lag)
-        if self._multi:
+        if hint is not None:
+            interval = _settle(self._speed_bounds, s_m, hint, lo, hi)
+        elif self._multi:
             interval = _search_rows(self._speed_bounds, self._speed_bounds_shifted, s_m, shift, lo, hi)
         else:
             interval = np.clip(np.searchsorted(self._speed_bounds, s_m, side="right") - 1, lo, hi)
@@ -676,21 +690,40 @@ class BatchPlannedPath:
         ahead_m = np.minimum(self.s_d_m + self._v_r * smoothing_s, length)
         free, most = self.free_lead_m, self.max_lead_m
         lead_factor = np.where(lead <= free, 1.0, np.where(lead >= most, 0.0, (most - lead) / (most - free)))
-        if self._multi:
-            planned = np.minimum(self.planned_speed(ahead_m), self.planned_speed(self.s_d_m))
-        else:  # (one call for both: the reference's figures are the same for every row)
-            n = ahead_m.size
-            both = self.planned_speed(np.concatenate([ahead_m, self.s_d_m]))
-            planned = np.minimum(both[:n], both[n:])
+        figures = (self._shift, length, self._base, self._top, self._interval_lo, self._interval_hi)
+        self._d_interval = _settle(self._speed_bounds, self.s_d_m, self._d_interval, self._interval_lo,
+                                   self._interval_hi)
+        planned = np.minimum(self._planned_speed(ahead_m, *figures, hint=self._d_interval),
+                             self._planned_speed(self.s_d_m, *figures, hint=self._d_interval))
         target = planned * _start_ramp(t_s, self.tau_s) * lead_factor
         if smoothing_s <= 0.0:
             self._v_r = target
         else:
             self._v_r = self._v_r + (target - self._v_r) * (1.0 - math.exp(-dt_s / smoothing_s))
+        self._d_piece = self._piece_of(np.minimum(np.maximum(self.s_d_m, 0.0), length), self._d_piece)
         _, _, _, kappa = self._pose_kappa_at(np.minimum(self.s_d_m + self._v_r * self.limits.actuator_lag_s, length),
-                                             want_pose=False)
-        x, y, th, _ = self._pose_kappa_at(self.s_d_m, want_kappa=False)
+                                             want_pose=False, hint=self._d_piece)
+        x, y, th, _ = self._pose_kappa_at(self.s_d_m, want_kappa=False, hint=self._d_piece)
         return BatchDesired(x, y, th, self._v_r, self._v_r * kappa, self.s_d_m >= length)
+
+
+def _settle(starts: Array, s_m: Array, index: IntArray, lo: int | IntArray, hi: int | IntArray) -> IntArray:
+    """Per row, the last index ``i`` in ``lo..hi`` with ``starts[i] <= s`` (``lo`` if none): what
+    ``np.searchsorted(starts, s, side="right") - 1`` gives within each row's own run of ``starts``,
+    walked to from ``index`` (the row's answer of the step before: a step or two away; far cheaper
+    than a search of unsorted values)."""
+    index = np.minimum(np.maximum(index, lo), hi)
+    while True:
+        back = (index > lo) & (starts[index] > s_m)
+        if not back.any():
+            break
+        index = index - back
+    while True:
+        on = (index < hi) & (starts[np.minimum(index + 1, hi)] <= s_m)
+        if not on.any():
+            break
+        index = index + on
+    return np.asarray(index, dtype=np.int64)
 
 
 def _search_rows(starts: Array, shifted_starts: Array, s_m: Array, shift: float | Array, lo: int | IntArray,
@@ -808,7 +841,9 @@ class BatchPathDistance:
             self._anchor, self._margin_m = first.copy(), np.zeros(x.shape)
             self._moved_m, self._span = np.zeros(x.shape), np.stack([first, last], axis=1)
         else:
-            first, last = self._segment_of(self.s_m - self.window_m), self._segment_of(self.s_m + self.window_m)
+            base, top = self._ref_base[self._which], self._ref_top[self._which]
+            first = _settle(self._start, self.s_m - self.window_m, self._span[:, 0], base, top)
+            last = _settle(self._start, self.s_m + self.window_m, self._span[:, 1], base, top)
             self._moved_m += np.hypot(x - self._x, y - self._y)
             full = ~(2.0 * self._moved_m + 1e-12 < self._margin_m)
             full |= (first != self._span[:, 0]) | (last != self._span[:, 1])

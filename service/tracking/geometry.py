@@ -19,9 +19,10 @@ from dataclasses import dataclass
 from service.tracking.types import require_finite, wrap_angle_rad
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Projection:
-    """The closest point of a path to a point."""
+    """The closest point of a path to a point. (Made every control step: not frozen, which would
+    cost three times as much to construct; treat it as immutable.)"""
 
     #: Arc length of the closest point.
     s_m: float
@@ -58,6 +59,9 @@ class Polyline:
         self.starts_m = list(itertools.accumulate([0.0, *self.lengths_m[:-1]]))
         self.headings_rad = [math.atan2(b[1] - a[1], b[0] - a[0]) for a, b in itertools.pairwise(distinct)]
         self.length_m = sum(self.lengths_m)
+        #: Per segment: start, unit direction (of its heading), length and arc length at its start, for project().
+        self._segments = [(a[0], a[1], math.cos(h), math.sin(h), length, start) for a, h, length, start
+                          in zip(distinct, self.headings_rad, self.lengths_m, self.starts_m, strict=False)]
 
     def segment_of(self, s_m: float) -> int:
         return min(max(bisect.bisect_right(self.starts_m, s_m) - 1, 0), len(self.lengths_m) - 1)
@@ -77,29 +81,30 @@ class Polyline:
         first, last = 0, len(self.lengths_m) - 1
         if near_s_m is not None and math.isfinite(window_m):
             first, last = self.segment_of(near_s_m - window_m), self.segment_of(near_s_m + window_m)
-        best: Projection | None = None
         best_sq = math.inf
+        best_index, best_along, best_dx, best_dy = -1, 0.0, 0.0, 0.0
+        segments = self._segments
         for index in range(first, last + 1):
-            (ax, ay), length, heading = self.points[index], self.lengths_m[index], self.headings_rad[index]
-            ux, uy = math.cos(heading), math.sin(heading)
-            along = min(max((x_m - ax) * ux + (y_m - ay) * uy, 0.0), length)
+            ax, ay, ux, uy, length, _ = segments[index]
+            along = (x_m - ax) * ux + (y_m - ay) * uy
+            along = 0.0 if along < 0.0 else length if along > length else along
             dx, dy = x_m - ax - along * ux, y_m - ay - along * uy
             distance_sq = dx * dx + dy * dy
             if distance_sq < best_sq:
-                best_sq = distance_sq
-                # At an inner vertex the side is taken across the mean of the two legs' directions
-                # (either leg alone calls a point straight past the corner neither side).
-                vertex = (index + 1 if along >= length and index + 1 < len(self.lengths_m)
-                          else index if along <= 0.0 and index > 0 else None)
-                sx, sy = ux, uy
-                if vertex is not None:
-                    h_in, h_out = self.headings_rad[vertex - 1], self.headings_rad[vertex]
-                    sx, sy = math.cos(h_in) + math.cos(h_out), math.sin(h_in) + math.sin(h_out)
-                side = sx * dy - sy * dx
-                sign = 1.0 if side >= 0.0 else -1.0
-                best = Projection(self.starts_m[index] + along, sign * math.sqrt(distance_sq), index, heading)
-        assert best is not None
-        return best
+                best_sq, best_index, best_along, best_dx, best_dy = distance_sq, index, along, dx, dy
+        assert best_index >= 0
+        _, _, ux, uy, length, start = segments[best_index]
+        # At an inner vertex the side is taken across the mean of the two legs' directions
+        # (either leg alone calls a point straight past the corner neither side).
+        vertex = (best_index + 1 if best_along >= length and best_index + 1 < len(self.lengths_m)
+                  else best_index if best_along <= 0.0 and best_index > 0 else None)
+        sx, sy = ux, uy
+        if vertex is not None:
+            h_in, h_out = self.headings_rad[vertex - 1], self.headings_rad[vertex]
+            sx, sy = math.cos(h_in) + math.cos(h_out), math.sin(h_in) + math.sin(h_out)
+        side = sx * best_dy - sy * best_dx
+        sign = 1.0 if side >= 0.0 else -1.0
+        return Projection(start + best_along, sign * math.sqrt(best_sq), best_index, self.headings_rad[best_index])
 
     def corners(self, min_turn_rad: float = math.radians(10.0)) -> list[Corner]:
         """The vertices where the heading turns by at least ``min_turn_rad``."""
