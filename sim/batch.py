@@ -120,6 +120,8 @@ class BatchPlant:
                                if noisy.any() else None)
         self._slip_draws = 0
         self._encoder_draws = 0
+        #: ``1 - exp(-dt / T)`` of the motor lag, for the step it was worked out for.
+        self._lag_factor: tuple[float, Array] | None = None
 
     def take(self, rows: IntArray) -> None:
         """Keep only these candidates' rows."""
@@ -130,6 +132,7 @@ class BatchPlant:
         for name in ("x_m", "y_m", "theta_rad", "left_radps", "right_radps", "left_pos_rad", "right_pos_rad",
                      "cmd_left", "cmd_right", "_ideal_rows", "_lag", "_trapezoid", "_seed_row"):
             setattr(self, name, getattr(self, name)[rows])
+        self._lag_factor = None
 
     def set_command(self, left_radps: Array, right_radps: Array) -> None:
         self.cmd_left, self.cmd_right = left_radps, right_radps
@@ -137,8 +140,11 @@ class BatchPlant:
     def _next_wheel_speed(self, current: Array, command: Array, dt_s: float) -> Array:
         p = self.p
         command = np.maximum(-p.max_wheel_speed_radps, np.minimum(p.max_wheel_speed_radps, command))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lagged = current + (command - current) * (1.0 - np.exp(-dt_s / p.motor_time_constant_s))
+        if self._lag_factor is None or self._lag_factor[0] != dt_s:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                self._lag_factor = (dt_s, 1.0 - np.exp(-dt_s / p.motor_time_constant_s))
+        with np.errstate(invalid="ignore"):
+            lagged = current + (command - current) * self._lag_factor[1]
         target = np.where(self._lag, lagged, command)
         max_change = p.max_wheel_accel_radps2 * dt_s
         return current + np.maximum(-max_change, np.minimum(max_change, target - current))
@@ -377,25 +383,26 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
             failed[index[bad & running]] = True
             running &= ~bad
             v_c, w_c = np.where(bad, 0.0, v_c), np.where(bad, 0.0, w_c)
-        # The figures of service.tracking.metrics, for the candidates still running.
+        # The figures of service.tracking.metrics, for the candidates still running (the others' are final).
         dv_signed = v_c - v_prev
         dv, dw = np.abs(dv_signed), np.abs(w_c - w_prev)
-        np.maximum(f["max_dv"], np.where(running, dv, 0.0), out=f["max_dv"])
-        np.maximum(f["max_dw"], np.where(running, dw, 0.0), out=f["max_dw"])
+        np.maximum(f["max_dv"], dv, out=f["max_dv"], where=running)
+        np.maximum(f["max_dw"], dw, out=f["max_dw"], where=running)
         if dt_s > 0.0:
-            np.maximum(f["peak_a"], np.where(running, dv / dt_s, 0.0), out=f["peak_a"])
-            np.maximum(f["peak_aa"], np.where(running, dw / dt_s, 0.0), out=f["peak_aa"])
+            np.maximum(f["peak_a"], dv / dt_s, out=f["peak_a"], where=running)
+            np.maximum(f["peak_aa"], dw / dt_s, out=f["peak_aa"], where=running)
             accel = dv_signed / dt_s
             if have_accel:
-                np.maximum(f["peak_j"], np.where(running, np.abs(accel - accel_prev) / dt_s, 0.0), out=f["peak_j"])
+                np.maximum(f["peak_j"], np.abs(accel - accel_prev) / dt_s, out=f["peak_j"], where=running)
             accel_prev, have_accel = accel, True
         if distance is not None:
             d = distance.distance(x, y)
-            f["sum_sq"] += np.where(running, d * d, 0.0)
-            np.maximum(f["max_xt"], np.where(running, d, 0.0), out=f["max_xt"])
+            np.add(f["sum_sq"], d * d, out=f["sum_sq"], where=running)
+            np.maximum(f["max_xt"], d, out=f["max_xt"], where=running)
         f["steps"] += running
-        f["end_t"] = np.where(running, t_s, f["end_t"])
-        f["rest_x"], f["rest_y"] = np.where(running, plant.x_m, f["rest_x"]), np.where(running, plant.y_m, f["rest_y"])
+        np.copyto(f["end_t"], t_s, where=running)
+        np.copyto(f["rest_x"], plant.x_m, where=running)
+        np.copyto(f["rest_y"], plant.y_m, where=running)
         v_prev, w_prev = v_c, w_c
         last_t = t_s
         if record:
@@ -404,13 +411,17 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
                                    strict=True):
                 trace[name].append(np.where(running, value, np.nan))
         done_steps += int(running.sum())
-        # The run ends at rest within the goal tolerance, as the rover measures itself.
-        ground_v, ground_w = twist_from_wheel_speeds(plant.left_radps, plant.right_radps, R, D_w)
-        near = np.hypot(reference.goal_x_m - x, reference.goal_y_m - y) < run.goal_tolerance_m
-        stopped = (np.abs(v_c) < STOPPED_MPS) & (np.abs(ground_v) < STOPPED_MPS) & (np.abs(ground_w) < STOPPED_RADPS)
-        now_arrived = running & desired.finished & near & stopped
-        arrived[index[now_arrived]] = True
-        running &= ~now_arrived
+        # The run ends at rest within the goal tolerance, as the rover measures itself (only a
+        # candidate whose reference has finished can).
+        ending = running & desired.finished
+        if ending.any():
+            ground_v, ground_w = twist_from_wheel_speeds(plant.left_radps, plant.right_radps, R, D_w)
+            near = np.hypot(reference.goal_x_m - x, reference.goal_y_m - y) < run.goal_tolerance_m
+            stopped = ((np.abs(v_c) < STOPPED_MPS) & (np.abs(ground_v) < STOPPED_MPS)
+                       & (np.abs(ground_w) < STOPPED_RADPS))
+            now_arrived = ending & near & stopped
+            arrived[index[now_arrived]] = True
+            running &= ~now_arrived
         if not running.any() or (should_stop is not None and should_stop()):
             break
         if on_progress is not None and k % 200 == 0:

@@ -38,8 +38,13 @@ _EMPTY: Array = np.empty(0)
 
 
 def wrap_angle_rad(angle_rad: Array) -> Array:
-    """:func:`service.tracking.types.wrap_angle_rad` over an array: into [-pi, pi)."""
-    return np.mod(angle_rad + math.pi, _TWO_PI) - math.pi
+    """:func:`service.tracking.types.wrap_angle_rad` over an array: into [-pi, pi). (The modulo,
+    slow, only where it changes anything: ``x % 2 pi`` is ``x`` for ``0 <= x < 2 pi``.)"""
+    shifted = angle_rad + math.pi
+    outside = ~((shifted >= 0.0) & (shifted < _TWO_PI))
+    if outside.any():
+        shifted[outside] = np.mod(shifted[outside], _TWO_PI)
+    return np.asarray(shifted - math.pi, dtype=np.float64)
 
 
 # --- (3), (11), (12)-(16), (27)-(30) ------------------------------------------------------------
@@ -576,8 +581,9 @@ class BatchPlannedPath:
         in the three blocks about the nearest block centre; a point for which any other block could
         hold a sample as close (by its centre's distance less its radius) is searched in full."""
         xs, ys = self._xs, self._ys
-        to_centre = np.hypot(self._block_cx[index] - px[:, None], self._block_cy[index] - py[:, None])
-        nearest = np.argmin(to_centre, axis=1)
+        centre_dx, centre_dy = self._block_cx[index] - px[:, None], self._block_cy[index] - py[:, None]
+        to_centre_sq = centre_dx * centre_dx + centre_dy * centre_dy
+        nearest = np.argmin(to_centre_sq, axis=1)
         first_block = np.maximum(nearest - 1, 0)
         offset = self._offset[index]
         window = (np.minimum(first_block[:, None] * _BLOCK + self._window, (self._count[index] - 1)[:, None])
@@ -588,8 +594,9 @@ class BatchPlannedPath:
         best, best_sq = window[rows, pick], d_sq[rows, pick]
         blocks = self._block_ids
         in_window = (blocks >= first_block[:, None]) & (blocks <= first_block[:, None] + 2)
-        bound = np.where(in_window, np.inf, to_centre - self._block_r[index])
-        unsure = np.flatnonzero(np.min(bound, axis=1) <= np.sqrt(best_sq) * (1.0 + 1e-9) + 1e-12)
+        # A block could hold a sample as close when its centre is within that distance plus its radius.
+        reach = np.sqrt(best_sq)[:, None] * (1.0 + 1e-9) + 1e-12 + self._block_r[index]
+        unsure = np.flatnonzero(np.any(~in_window & (to_centre_sq <= reach * reach), axis=1))
         for i in np.unique(index[unsure]):
             rows_i = unsure[index[unsure] == i]
             cxs, cys = self._corner_xy[int(i)]  # type: ignore[misc]
