@@ -54,6 +54,9 @@ from sim.batch import BatchPlantParams, BatchResult, BatchRun, run_batches
 CORNER_TOLERANCES_M = (0.03, 0.05, 0.1, 0.2)
 GAIN_RANGES = {"A": (1.0, 20.0), "B": (1.0, 6.0), "k2": (0.5, 10.0), "k3": (0.5, 12.0)}
 STAGE2_CANDIDATES = 48
+#: Stage 1 runs this many candidates (or a tenth, if more) in full first: the 48th best of them
+#: bounds what a finalist can score, and the others stop once their cross-track alone is above it.
+FIRST_SAMPLE = 500
 OBJECTIVE = ("minimise the worst case, over the paths and the rover variations, of cross-track max + "
              "cross-track RMS against the path itself (a path that starts far off it counts for arrival and "
              "smoothness only); subject to: every run reaches its goal at rest, "
@@ -227,11 +230,19 @@ class Figures:
     arrived: Array
     #: How many runs (path x variation) each candidate has finished.
     runs: Array
+    #: Stopped part-way: its cross-track error alone was already worse than the finalists' (its
+    #: figures are those so far; it counts as not arrived).
+    ruled_out: Array
 
     @staticmethod
     def empty(n: int) -> Figures:
         return Figures(np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.ones(n, dtype=bool),
-                       np.zeros(n, dtype=np.int64))
+                       np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool))
+
+    def put(self, rows: Array, other: Figures) -> None:
+        """The figures of these candidates, from a search of them alone."""
+        for name, value in vars(other).items():
+            getattr(self, name)[rows] = value
 
     def add(self, rows: Array, result: BatchResult, cross_track: bool) -> None:
         figures = [("dv_mps", result.max_dv_per_step_mps), ("jerk_mps3", result.peak_jerk_mps3),
@@ -242,6 +253,8 @@ class Figures:
             target = getattr(self, name)
             target[rows] = np.maximum(target[rows], np.nan_to_num(value, nan=np.inf))
         self.arrived[rows] &= result.arrived & ~result.failed
+        if result.gave_up is not None:
+            self.ruled_out[rows] |= result.gave_up
         self.runs[rows] += 1
 
     @property
@@ -307,6 +320,9 @@ class TuneResult:
     candidate_steps: int
     elapsed_s: float
     stage1: dict[str, list[float]] = field(default_factory=dict)
+    #: Of the candidates evaluated, those stopped part-way once their cross-track error alone
+    #: was worse than the 48th best of the first sample's (they could not be finalists).
+    ruled_out_early: int = 0
 
 
 def _duration_s(path: TunePath, rover: Rover) -> float:
@@ -316,13 +332,15 @@ def _duration_s(path: TunePath, rover: Rover) -> float:
 
 def evaluate(rover: Rover, candidates: Candidates, paths: Sequence[TunePath], variation_set: Sequence[Variation],
              progress: Progress, stop: list[bool], references: dict[tuple[int, float], WaypointPath] | None = None,
-             all_at_once: bool = False) -> tuple[Figures, bool, int]:
+             all_at_once: bool = False, give_up_above_m: float = math.inf) -> tuple[Figures, bool, int]:
     """Every candidate on every path and variation; worst cases. One run per corner tolerance and
     path, the variations stacked as rows of it (each row its own plant); the runs of one corner
     tolerance advance in one lock step (:func:`sim.batch.run_batches`), or all of them with
     ``all_at_once``. ``references`` keeps the planned paths between calls (building one plans every
-    corner; the batch only reads it). Returns the figures, whether every run finished (False when
-    stopped: the tolerances done by then have their figures), and the candidate-steps simulated."""
+    corner; the batch only reads it). A run stops once its cross-track error against the path is
+    above ``give_up_above_m`` (on the paths where it counts). Returns the figures, whether every run
+    finished (False when stopped: the tolerances done by then have their figures), and the
+    candidate-steps simulated."""
     figures = Figures.empty(candidates.n)
     steps_total = 0
     n_var = len(variation_set)
@@ -347,7 +365,8 @@ def evaluate(rover: Rover, candidates: Candidates, paths: Sequence[TunePath], va
                 references[key] = rover.reference(path, tolerance)
             run = BatchRun(reference=references[key], gains=gains, limits=rover.limits(n * n_var),
                            plant=plant, initial_pose=path.start, dt_s=rover.dt_s, duration_s=_duration_s(path, rover),
-                           goal_tolerance_m=rover.config.control.goal_tolerance_m, odometry=True)
+                           goal_tolerance_m=rover.config.control.goal_tolerance_m, odometry=True,
+                           give_up_above_m=math.inf if path.starts_off_path else give_up_above_m)
             runs.append((rows, run, path))
         groups.append(runs)
     if all_at_once:
@@ -415,7 +434,22 @@ def tune(config: DaemonConfig, config_name: str, paths: Sequence[TunePath], n_ca
     started = time.perf_counter()
     try:
         references: dict[tuple[int, float], WaypointPath] = {}
-        stage1, complete1, steps1 = evaluate(rover, candidates, paths, variation_set[:1], progress, stop, references)
+        # Stage 1: a first sample in full; its 48th best objective bounds every finalist's (the
+        # objective is at least the cross-track max), so the others stop once above it: the
+        # finalists are the same as with every candidate run to its end.
+        stage1 = Figures.empty(candidates.n)
+        sample = np.arange(min(candidates.n, max(FIRST_SAMPLE, candidates.n // 10)))
+        first, complete1, steps1 = evaluate(rover, candidates.take(sample), paths, variation_set[:1], progress, stop,
+                                            references)
+        stage1.put(sample, first)
+        if complete1 and sample.size < candidates.n:
+            ranked = np.sort(first.objective_m[first.arrived])
+            bound = float(ranked[STAGE2_CANDIDATES - 1]) if ranked.size >= STAGE2_CANDIDATES else math.inf
+            rest = np.arange(sample.size, candidates.n)
+            others, complete1, steps_rest = evaluate(rover, candidates.take(rest), paths, variation_set[:1], progress,
+                                                     stop, references, give_up_above_m=bound)
+            stage1.put(rest, others)
+            steps1 += steps_rest
         # Candidates stopped part-way have no figures for some path: they do not count.
         evaluated1 = stage1.runs == len(paths)
         # The current config's bounds: its own worst figures over every variation (stage 2 includes it).
@@ -456,7 +490,8 @@ def tune(config: DaemonConfig, config_name: str, paths: Sequence[TunePath], n_ca
         candidates_evaluated=int(evaluated1.sum()), paths=[p.name for p in paths],
         variations=[v.name for v in (variation_set if stage2 is not None else variation_set[:1])],
         candidate_steps=steps1 + steps2, elapsed_s=elapsed,
-        stage1={"objective_m": stage1.objective_m.tolist(), "jerk_mps3": stage1.jerk_mps3.tolist()})
+        stage1={"objective_m": stage1.objective_m.tolist(), "jerk_mps3": stage1.jerk_mps3.tolist()},
+        ruled_out_early=int((stage1.ruled_out & evaluated1).sum()))
     return result, candidates, stage1, best, top
 
 
@@ -478,6 +513,9 @@ def print_report(result: TuneResult, profile: str) -> None:
     print(f"objective: {result.objective}")
     print(f"searched: {result.candidates_evaluated} candidates x {len(result.paths)} paths "
           f"({', '.join(result.paths)}); finalists checked on {result.checked}")
+    if result.ruled_out_early:
+        print(f"  ({result.ruled_out_early} of them stopped part-way: their cross-track error alone was already "
+              f"worse than the {STAGE2_CANDIDATES}th best)")
     print(f"simulated {result.candidate_steps / 1e6:.1f} M candidate-steps in {result.elapsed_s:.1f} s")
     if result.stopped_early:
         print("stopped early (Ctrl-C): the best found so far")

@@ -215,6 +215,10 @@ class BatchRun:
     duration_s: float
     goal_tolerance_m: float
     odometry: bool = False
+    #: A candidate whose cross-track error against the path exceeds this stops there, marked
+    #: ``gave_up`` with its figures so far: a search that knows no such candidate can win spares
+    #: the rest of its run.
+    give_up_above_m: float = math.inf
 
 
 @dataclass
@@ -237,6 +241,8 @@ class BatchResult:
     candidate_steps: int
     #: Recorded per step (when asked): name -> array of shape (steps, N).
     trace: dict[str, Array] = field(default_factory=dict)
+    #: Stopped by ``give_up_above_m`` (neither arrived nor failed); None when there was no such bound.
+    gave_up: BoolArray | None = None
 
 
 TRACE_NAMES = ("x_m", "y_m", "theta_rad", "true_x_m", "true_y_m", "true_theta_rad", "x_d_m", "y_d_m",
@@ -287,7 +293,7 @@ def run_batches(runs: Sequence[BatchRun], on_progress: Callable[[int, int], None
     for r in runs:
         rows = slice(start, start + r.gains.n)
         start += r.gains.n
-        part: dict[str, Any] = {name: value[rows] for name, value in vars(merged).items()
+        part: dict[str, Any] = {name: None if value is None else value[rows] for name, value in vars(merged).items()
                                 if name not in ("trace", "candidate_steps")}
         results.append(BatchResult(**part, candidate_steps=int(merged.steps[rows].sum())))
     return results
@@ -351,6 +357,8 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
     running = np.ones(n, dtype=bool)
     arrived = np.zeros(n, dtype=bool)
     failed = np.zeros(n, dtype=bool)
+    ceiling = np.array([r.give_up_above_m for r in runs])[which]
+    gave_up = np.zeros(n, dtype=bool) if np.isfinite(ceiling).any() else None
     f = {name: np.zeros(n) for name in _FIGURES}
     f["rest_x"][:], f["rest_y"][:] = start_x, start_y
     out = {name: value.copy() for name, value in f.items()}
@@ -399,6 +407,10 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
             d = distance.distance(x, y)
             np.add(f["sum_sq"], d * d, out=f["sum_sq"], where=running)
             np.maximum(f["max_xt"], d, out=f["max_xt"], where=running)
+            if gave_up is not None:
+                over = running & (f["max_xt"] > ceiling)
+                gave_up[index[over]] = True
+                running &= ~over
         f["steps"] += running
         np.copyto(f["end_t"], t_s, where=running)
         np.copyto(f["rest_x"], plant.x_m, where=running)
@@ -442,6 +454,7 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
             controller.take(rows)
             plant.take(rows)
             limits = limits.take(rows)
+            ceiling = ceiling[rows]
             if last_step is not None:
                 last_step = last_step[rows]
             if distance is not None:
@@ -454,7 +467,7 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
         max_dw_per_step_radps=out["max_dw"], peak_accel_mps2=out["peak_a"], peak_ang_accel_radps2=out["peak_aa"],
         peak_jerk_mps3=out["peak_j"], path_cross_track_rms_m=rms if distance is not None else np.full(n, np.nan),
         path_cross_track_max_m=out["max_xt"] if distance is not None else np.full(n, np.nan),
-        rest_m=np.hypot(goal_x - out["rest_x"], goal_y - out["rest_y"]), candidate_steps=done_steps,
+        rest_m=np.hypot(goal_x - out["rest_x"], goal_y - out["rest_y"]), candidate_steps=done_steps, gave_up=gave_up,
         trace={name: np.array(values) for name, values in trace.items()})
 
 

@@ -82,3 +82,30 @@ def test_ctrl_c_stops_the_search_cleanly(tmp_path: Path) -> None:
     else:
         assert process.returncode == 1
         assert "stopped before any candidate" in err
+
+
+def test_stopping_hopeless_candidates_early_changes_no_finalist_and_no_choice(tmp_path: Path,
+                                                                            monkeypatch: object) -> None:
+    """Stage 1 runs a first sample in full and stops the others once their cross-track error alone
+    is worse than the sample's Nth best: the search must end with the same finalists' figures and
+    the same choice as when every candidate runs to its end."""
+    import service.tune as tune_module
+    from service.config import load_daemon_config
+
+    config_path, path = write_rover(tmp_path)
+    config, _, _ = load_daemon_config(config_path)
+    paths = [tune_module.path_from_file(path)]
+    setattr_ = monkeypatch.setattr  # type: ignore[attr-defined]
+    setattr_(tune_module, "STAGE2_CANDIDATES", 6)
+    results = {}
+    for sample in (100, 10**9):
+        setattr_(tune_module, "FIRST_SAMPLE", sample)
+        result, _, stage1, _, top = tune_module.tune(config, "rover", paths, 150, 3, None, None, False)
+        results[sample] = (result, stage1, top)
+    pruned, full = results[100], results[10**9]
+    assert pruned[0].ruled_out_early >= 10  # the bound did stop candidates
+    assert full[0].ruled_out_early == 0
+    assert pruned[2].tolist() == full[2].tolist()  # the same finalists
+    assert pruned[0].chosen == full[0].chosen
+    assert pruned[0].current == full[0].current
+    assert pruned[0].candidate_steps < full[0].candidate_steps
