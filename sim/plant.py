@@ -89,7 +89,8 @@ class DiffDrivePlant:
         self._encoder_rng = random.Random(params.seed + 1_000_003)
 
     def set_command(self, command: WheelSpeeds) -> None:
-        require_finite("plant command", "left_radps right_radps", command.left_radps, command.right_radps)
+        if not math.isfinite(command.left_radps + command.right_radps):  # (the check inlined: every step)
+            require_finite("plant command", "left_radps right_radps", command.left_radps, command.right_radps)
         self.command = command
 
     @property

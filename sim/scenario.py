@@ -84,7 +84,8 @@ def run_scenario(config: Scenario, on_step: Callable[[TrackerStep], None] | None
         step = tracker.step(t_s, measured, t_s)
         steps.append(step)
         true_poses.append(plant.pose)
-        feedback.append(WheelFeedback(plant.wheel_speeds, *plant.wheel_positions_rad, measured_monotonic_s=t_s))
+        left_pos_rad, right_pos_rad = plant.wheel_positions_rad
+        feedback.append(WheelFeedback(plant.wheel_speeds, left_pos_rad, right_pos_rad, t_s))
         if on_step is not None:
             on_step(step)
         if step.finished and _arrived(step, measured, plant, goal, config.goal_tolerance_m):

@@ -33,8 +33,10 @@ class LocalError:
 def local_error(current: Pose2D, desired: Pose2D) -> LocalError:
     """Equation (3): rotate the global error ``[x_d - x_c, y_d - y_c]`` into the
     robot's frame; the heading error is wrapped into [-pi, pi)."""
-    require_finite("local_error (3)", "x_c y_c theta_c x_d y_d theta_d",
-                   current.x_m, current.y_m, current.theta_rad, desired.x_m, desired.y_m, desired.theta_rad)
+    if not math.isfinite(current.x_m + current.y_m + current.theta_rad + desired.x_m + desired.y_m
+                         + desired.theta_rad):  # (the check inlined: this runs every step)
+        require_finite("local_error (3)", "x_c y_c theta_c x_d y_d theta_d",
+                       current.x_m, current.y_m, current.theta_rad, desired.x_m, desired.y_m, desired.theta_rad)
     e_x = desired.x_m - current.x_m
     e_y = desired.y_m - current.y_m
     cos_c = math.cos(current.theta_rad)
@@ -113,7 +115,8 @@ def shunting_step(x: float, u: float, p: ShuntingParams, dt_s: float) -> float:
     step moves ``x`` toward it without overshoot, so the state stays in
     ``[-D, B]`` for every ``dt`` and every input (explicit Euler does not).
     """
-    require_finite("shunting_step", "x u dt_s", x, u, dt_s)
+    if not math.isfinite(x + u + dt_s):  # (the check inlined: this runs every step)
+        require_finite("shunting_step", "x u dt_s", x, u, dt_s)
     if dt_s < 0.0:
         raise ValueError(f"shunting_step: dt_s must be >= 0, got {dt_s}")
     excitation = u if u > 0.0 else 0.0  # f(u), inlined on the hot path

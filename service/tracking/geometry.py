@@ -78,9 +78,12 @@ class Polyline:
         """The closest point of the path to ``(x, y)``; only among the segments within
         ``window_m`` of arc length from ``near_s_m`` when given (a path that crosses itself
         is then followed in order)."""
-        first, last = 0, len(self.lengths_m) - 1
-        if near_s_m is not None and math.isfinite(window_m):
-            first, last = self.segment_of(near_s_m - window_m), self.segment_of(near_s_m + window_m)
+        top = len(self.lengths_m) - 1
+        first, last = 0, top
+        if near_s_m is not None and math.isfinite(window_m):  # (segment_of, inlined: this runs every step)
+            starts = self.starts_m
+            first = min(max(bisect.bisect_right(starts, near_s_m - window_m) - 1, 0), top)
+            last = min(max(bisect.bisect_right(starts, near_s_m + window_m) - 1, 0), top)
         best_sq = math.inf
         best_index, best_along, best_dx, best_dy = -1, 0.0, 0.0, 0.0
         segments = self._segments

@@ -87,8 +87,9 @@ def limit_acceleration(target: Twist2D, previous: Twist2D, dt_s: float,
 def apply_limits(v_c: float, w_c: float, previous: Twist2D, dt_s: float, limits: RoverLimits) -> LimitedCommand:
     """Saturate the controller's command, then limit its acceleration from the
     previous command sent. Non-finite input raises; it never becomes a command."""
-    require_finite("apply_limits", "v_c w_c dt_s previous_v previous_w",
-                   v_c, w_c, dt_s, previous.v_mps, previous.w_radps)
+    if not math.isfinite(v_c + w_c + dt_s + previous.v_mps + previous.w_radps):  # (inlined: runs every step)
+        require_finite("apply_limits", "v_c w_c dt_s previous_v previous_w",
+                       v_c, w_c, dt_s, previous.v_mps, previous.w_radps)
     if dt_s < 0.0:
         raise ValueError(f"apply_limits: dt_s must be >= 0, got {dt_s}")
     v_sat, w_sat, acted = saturate_speed(v_c, w_c, limits)

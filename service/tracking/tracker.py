@@ -7,6 +7,8 @@ the tracking time, and integrates with the measured time since the last step.
 
 from __future__ import annotations
 
+import math
+
 from service.tracking.baselines import PathFollower
 from service.tracking.control import Controller, local_error
 from service.tracking.geometry import PathTracker
@@ -40,7 +42,8 @@ class Tracker:
         Raises :class:`service.tracking.types.NonFiniteInputError` for a NaN or infinite
         pose or time, before any state changes: a bad input never becomes a command.
         """
-        require_finite("tracker step", "t_s x_c y_c theta_c", t_s, pose.x_m, pose.y_m, pose.theta_rad)
+        if not math.isfinite(t_s + pose.x_m + pose.y_m + pose.theta_rad):  # (the check inlined: every step)
+            require_finite("tracker step", "t_s x_c y_c theta_c", t_s, pose.x_m, pose.y_m, pose.theta_rad)
         dt_s = 0.0 if self._last_t_s is None else t_s - self._last_t_s
         if dt_s < 0.0:
             raise ValueError(f"tracker step: time went back by {-dt_s:.6f} s")
