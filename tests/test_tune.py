@@ -109,3 +109,33 @@ def test_stopping_hopeless_candidates_early_changes_no_finalist_and_no_choice(tm
     assert pruned[0].chosen == full[0].chosen
     assert pruned[0].current == full[0].current
     assert pruned[0].candidate_steps < full[0].candidate_steps
+
+
+def test_a_search_split_into_shards_gives_each_candidate_the_figures_of_the_whole(tmp_path: Path) -> None:
+    """Candidates never interact: the stage-1 figures of two shards of the candidate table, each
+    searched alone (as on two machines), are those of the whole table searched at once."""
+    import numpy as np
+
+    import service.tune as tune_module
+    from service.config import load_daemon_config
+
+    config_path, path = write_rover(tmp_path)
+    config, _, _ = load_daemon_config(config_path)
+    rover = tune_module.Rover(config)
+    paths = [tune_module.path_from_file(path)]
+    candidates = tune_module.random_candidates(30, tune_module.current_gains(config), np.random.default_rng(4))
+    nominal = tune_module.variations(rover.lag_s)[:1]
+
+    def search(rows: np.ndarray) -> tune_module.Figures:
+        figures, complete, _ = tune_module.evaluate(rover, candidates.take(rows), paths, nominal,
+                                                    tune_module.Progress(1.0, False), [False])
+        assert complete
+        return figures
+
+    whole = search(np.arange(30))
+    shards = [np.arange(0, 30, 2), np.arange(1, 30, 2)]
+    for rows in shards:
+        part = search(rows)
+        for name, value in vars(part).items():
+            np.testing.assert_array_equal(value, getattr(whole, name)[rows], err_msg=name)
+    assert len(set(np.round(whole.objective_m, 9))) > 10  # different candidates, different figures
