@@ -118,9 +118,12 @@ def main() -> None:
         result, *_ = tune(config, "config/rover-can.yaml", benchmark_paths(), args.candidates, 0, None, None, False)
         elapsed = time.perf_counter() - started
         print(f"neurotrack tune config/rover-can.yaml: {result.candidates_evaluated} candidates x "
-              f"{len(result.paths)} paths + {len(result.variations)} variations of the finalists: {elapsed:.1f} s, "
-              f"{result.candidate_steps / elapsed / 1e6:.2f} M candidate-steps/s; target < 60 s: "
-              f"{'met' if elapsed < 60 else f'missed by {elapsed / 60:.1f}x'}")
+              f"{len(result.paths)} paths ({result.ruled_out_early} stopped part-way as hopeless) + "
+              f"{len(result.variations)} variations of the finalists: {elapsed:.1f} s, "
+              f"{result.candidate_steps / 1e6:.1f} M candidate-steps at "
+              f"{result.candidate_steps / elapsed / 1e6:.2f} M/s "
+              f"({result.candidate_steps / elapsed / scalar_steps_per_s:.1f}x the scalar runner's steps/s); "
+              f"target < 60 s: {'met' if elapsed < 60 else f'missed by {elapsed / 60:.1f}x'}")
 
 
 if __name__ == "__main__":

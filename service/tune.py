@@ -337,8 +337,9 @@ def evaluate(rover: Rover, candidates: Candidates, paths: Sequence[TunePath], va
     path, the variations stacked as rows of it (each row its own plant); the runs of one corner
     tolerance advance in one lock step (:func:`sim.batch.run_batches`), or all of them with
     ``all_at_once``. ``references`` keeps the planned paths between calls (building one plans every
-    corner; the batch only reads it). A run stops once its cross-track error against the path is
-    above ``give_up_above_m`` (on the paths where it counts). Returns the figures, whether every run
+    corner; the batch only reads it). A candidate stops, on every path of the lock step, once its
+    cross-track error against one path is above ``give_up_above_m`` (on the paths where it
+    counts). Returns the figures, whether every run
     finished (False when stopped: the tolerances done by then have their figures), and the
     candidate-steps simulated."""
     figures = Figures.empty(candidates.n)
@@ -366,7 +367,8 @@ def evaluate(rover: Rover, candidates: Candidates, paths: Sequence[TunePath], va
             run = BatchRun(reference=references[key], gains=gains, limits=rover.limits(n * n_var),
                            plant=plant, initial_pose=path.start, dt_s=rover.dt_s, duration_s=_duration_s(path, rover),
                            goal_tolerance_m=rover.config.control.goal_tolerance_m, odometry=True,
-                           give_up_above_m=math.inf if path.starts_off_path else give_up_above_m)
+                           give_up_above_m=math.inf if path.starts_off_path else give_up_above_m,
+                           give_up_together=rows[stacked])
             runs.append((rows, run, path))
         groups.append(runs)
     if all_at_once:

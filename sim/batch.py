@@ -219,6 +219,9 @@ class BatchRun:
     #: ``gave_up`` with its figures so far: a search that knows no such candidate can win spares
     #: the rest of its run.
     give_up_above_m: float = math.inf
+    #: Per candidate, who gives up with it: candidates of the same id (in any run of one lock step,
+    #: :func:`run_batches`) give up together, the first time one of them does.
+    give_up_together: IntArray | None = None
 
 
 @dataclass
@@ -359,6 +362,10 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
     failed = np.zeros(n, dtype=bool)
     ceiling = np.array([r.give_up_above_m for r in runs])[which]
     gave_up = np.zeros(n, dtype=bool) if np.isfinite(ceiling).any() else None
+    together: IntArray | None = None
+    if gave_up is not None and all(r.give_up_together is not None for r in runs):
+        together = np.concatenate([np.asarray(r.give_up_together, dtype=np.int64) for r in runs])
+        hopeless = np.zeros(int(together.max()) + 1, dtype=bool)
     f = {name: np.zeros(n) for name in _FIGURES}
     f["rest_x"][:], f["rest_y"][:] = start_x, start_y
     out = {name: value.copy() for name, value in f.items()}
@@ -409,6 +416,9 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
             np.maximum(f["max_xt"], d, out=f["max_xt"], where=running)
             if gave_up is not None:
                 over = running & (f["max_xt"] > ceiling)
+                if together is not None:
+                    hopeless[together[over]] = True
+                    over = running & hopeless[together]
                 gave_up[index[over]] = True
                 running &= ~over
         f["steps"] += running
@@ -455,6 +465,8 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
             plant.take(rows)
             limits = limits.take(rows)
             ceiling = ceiling[rows]
+            if together is not None:
+                together = together[rows]
             if last_step is not None:
                 last_step = last_step[rows]
             if distance is not None:

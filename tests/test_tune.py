@@ -14,6 +14,7 @@ import yaml
 
 from service.cli import main
 from service.config import DaemonConfig, parse_model
+from service.tracking.types import Pose2D
 
 CONFIG = {
     "rover": {"wheel_radius_m": 0.1, "track_width_m": 0.5, "actuator_lag_s": 0.05,
@@ -94,7 +95,9 @@ def test_stopping_hopeless_candidates_early_changes_no_finalist_and_no_choice(tm
 
     config_path, path = write_rover(tmp_path)
     config, _, _ = load_daemon_config(config_path)
-    paths = [tune_module.path_from_file(path)]
+    # The path, and a start far off it (whose cross-track does not count: its runs stop with the others).
+    paths = [tune_module.path_from_file(path),
+             tune_module.TunePath("off", [(0.0, 0.0), (3.0, 0.0)], Pose2D(-1.0, 1.0, 3.0), starts_off_path=True)]
     setattr_ = monkeypatch.setattr  # type: ignore[attr-defined]
     setattr_(tune_module, "STAGE2_CANDIDATES", 6)
     results = {}
