@@ -30,6 +30,7 @@ from service.tracking.batch import (
     BatchLimits,
     BatchPathDistance,
     BatchPlannedPath,
+    BatchPredictor,
     BatchReference,
     BoolArray,
     IntArray,
@@ -49,6 +50,7 @@ from service.tracking.control import (
 from service.tracking.geometry import Polyline
 from service.tracking.limits import RoverLimits
 from service.tracking.paths import PlannedWaypointPath, Reference, reference_path
+from service.tracking.tracker import predictor_lag_of
 from service.tracking.types import Pose2D
 from sim.plant import PlantParams
 from sim.scenario import STOPPED_MPS, STOPPED_RADPS, Scenario
@@ -215,6 +217,9 @@ class BatchRun:
     duration_s: float
     goal_tolerance_m: float
     odometry: bool = False
+    #: The actuator lag the tracker predicts the pose over; None: the tracker's default
+    #: (:func:`service.tracking.tracker.predictor_lag_of`), 0: none.
+    predictor_lag_s: float | None = None
     #: A candidate whose cross-track error against the path exceeds this stops there, marked
     #: ``gave_up`` with its figures so far: a search that knows no such candidate can win spares
     #: the rest of its run.
@@ -280,9 +285,10 @@ def run_batches(runs: Sequence[BatchRun], on_progress: Callable[[int, int], None
     first = runs[0]
     shared = all(isinstance(r.reference, PlannedWaypointPath) for r in runs) and all(
         (r.dt_s, r.goal_tolerance_m, r.odometry, r.gains.kind, r.limits.wheel_radius_m, r.limits.track_width_m,
-         r.plant.wheel_radius_m, r.plant.track_width_m)
+         r.limits.min_turn_radius_m, r.plant.wheel_radius_m, r.plant.track_width_m, _predictor_lag_s(r))
         == (first.dt_s, first.goal_tolerance_m, first.odometry, first.gains.kind, first.limits.wheel_radius_m,
-            first.limits.track_width_m, first.plant.wheel_radius_m, first.plant.track_width_m) for r in runs)
+            first.limits.track_width_m, first.limits.min_turn_radius_m, first.plant.wheel_radius_m,
+            first.plant.track_width_m, _predictor_lag_s(first)) for r in runs)
     if len(runs) == 1 or not shared:
         results = []
         for r in runs:
@@ -302,6 +308,10 @@ def run_batches(runs: Sequence[BatchRun], on_progress: Callable[[int, int], None
     return results
 
 
+def _predictor_lag_s(run: BatchRun) -> float:
+    return predictor_lag_of(run.reference) if run.predictor_lag_s is None else run.predictor_lag_s
+
+
 def _concatenate(runs: Sequence[BatchRun]) -> tuple[BatchGains, BatchLimits, BatchPlantParams]:
     """The candidates of several runs as one batch's rows."""
     g, lim, p = [r.gains for r in runs], [r.limits for r in runs], [r.plant for r in runs]
@@ -312,7 +322,7 @@ def _concatenate(runs: Sequence[BatchRun]) -> tuple[BatchGains, BatchLimits, Bat
 
     limits = BatchLimits(column("max_speed_mps"), column("max_turn_rate_radps"), column("max_wheel_speed_radps"),
                          column("max_accel_mps2"), column("max_ang_accel_radps2"), lim[0].wheel_radius_m,
-                         lim[0].track_width_m)
+                         lim[0].track_width_m, lim[0].min_turn_radius_m)
     plant = BatchPlantParams(p[0].wheel_radius_m, p[0].track_width_m, *(np.concatenate([getattr(x, name) for x in p])
                              for name in _PLANT_COLUMNS))
     return gains, limits, plant
@@ -347,6 +357,10 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
     goal_x = np.broadcast_to(reference.goal_x_m, (n,)).copy()
     goal_y = np.broadcast_to(reference.goal_y_m, (n,)).copy()
     controller = BatchController(gains)
+    lag_s = _predictor_lag_s(run)
+    predictor = BatchPredictor(lag_s, n) if lag_s > 0.0 else None
+    if predictor is not None and isinstance(reference, BatchPlannedPath):
+        reference.kappa_ahead_s = 0.0  # as PlannedWaypointPath.use_predicted_pose
     start_x = np.array([r.initial_pose.x_m for r in runs])[which]
     start_y = np.array([r.initial_pose.y_m for r in runs])[which]
     start_theta = np.array([r.initial_pose.theta_rad for r in runs])[which]
@@ -389,8 +403,10 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
             x, y, theta = odo_x, odo_y, odo_theta
         else:
             x, y, theta = plant.x_m, plant.y_m, plant.theta_rad
-        desired = reference.sample(k, t_s, dt_s, x, y)
-        e_D, e_L, e_theta = local_error(x, y, theta, desired.x_m, desired.y_m, desired.theta_rad)
+        # (3) takes the posture predicted over the actuator's lag (service.tracking.tracker).
+        x_c, y_c, theta_c = (x, y, theta) if predictor is None else predictor.predict(x, y, theta, v_prev, w_prev, dt_s)
+        desired = reference.sample(k, t_s, dt_s, x_c, y_c)
+        e_D, e_L, e_theta = local_error(x_c, y_c, theta_c, desired.x_m, desired.y_m, desired.theta_rad)
         v_c_raw, w_c_raw = controller.step(e_D, e_L, e_theta, desired.v_d, desired.w_d, dt_s)
         v_c, w_c = apply_limits(v_c_raw, w_c_raw, v_prev, w_prev, dt_s, limits)
         bad = ~np.isfinite(v_c + w_c + x + y + theta)
@@ -462,6 +478,8 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
             last_left, last_right = last_left[rows], last_right[rows]
             reference.take(rows)
             controller.take(rows)
+            if predictor is not None:
+                predictor.take(rows)
             plant.take(rows)
             limits = limits.take(rows)
             ceiling = ceiling[rows]
@@ -503,7 +521,8 @@ def batch_limits_of(limits: RoverLimits, n: int = 1) -> BatchLimits:
     ones = np.ones(n)
     return BatchLimits(limits.max_speed_mps * ones, limits.max_turn_rate_radps * ones,
                        limits.max_wheel_speed_radps * ones, limits.max_accel_mps2 * ones,
-                       limits.max_ang_accel_radps2 * ones, limits.wheel_radius_m, limits.track_width_m)
+                       limits.max_ang_accel_radps2 * ones, limits.wheel_radius_m, limits.track_width_m,
+                       limits.min_turn_radius_m)
 
 
 def batch_run_of(scenario: Scenario, n: int = 1) -> BatchRun:
@@ -512,4 +531,5 @@ def batch_run_of(scenario: Scenario, n: int = 1) -> BatchRun:
     return BatchRun(reference=scenario.reference, gains=batch_gains_of(scenario.controller, n),
                     limits=batch_limits_of(scenario.limits, n), plant=BatchPlantParams.of([scenario.plant] * n),
                     initial_pose=scenario.initial_pose, dt_s=scenario.dt_s, duration_s=scenario.duration_s,
-                    goal_tolerance_m=scenario.goal_tolerance_m, odometry=scenario.odometry)
+                    goal_tolerance_m=scenario.goal_tolerance_m, odometry=scenario.odometry,
+                    predictor_lag_s=scenario.predictor_lag_s)

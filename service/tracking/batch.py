@@ -21,6 +21,7 @@ import numpy.typing as npt
 
 from service.tracking.geometry import Polyline
 from service.tracking.paths import PlannedWaypointPath, Reference, Trajectory, WaypointPath
+from service.tracking.predictor import PredictorParams, lagged_twist, predict_pose
 from service.tracking.speed_profile import CornerPiece
 
 Array = npt.NDArray[np.float64]
@@ -166,17 +167,22 @@ class BatchLimits:
     max_ang_accel_radps2: Array
     wheel_radius_m: float
     track_width_m: float
+    min_turn_radius_m: float = 0.0
 
     def take(self, rows: IntArray) -> BatchLimits:
         return BatchLimits(self.max_speed_mps[rows], self.max_turn_rate_radps[rows],
                            self.max_wheel_speed_radps[rows], self.max_accel_mps2[rows],
-                           self.max_ang_accel_radps2[rows], self.wheel_radius_m, self.track_width_m)
+                           self.max_ang_accel_radps2[rows], self.wheel_radius_m, self.track_width_m,
+                           self.min_turn_radius_m)
 
 
 def apply_limits(v_c: Array, w_c: Array, v_prev: Array, w_prev: Array, dt_s: float,
                  limits: BatchLimits) -> tuple[Array, Array]:
     """:func:`service.tracking.limits.apply_limits` per candidate: saturate the speeds by one factor
     (the curvature kept), then move from the previous command no faster than the accelerations."""
+    if limits.min_turn_radius_m > 0.0:  # the curvature's own limit first, as the scalar one
+        radius = limits.min_turn_radius_m
+        w_c = np.where(np.abs(w_c) * radius > np.abs(v_c), np.copysign(np.abs(v_c) / radius, w_c), w_c)
     abs_v, abs_w = np.abs(v_c), np.abs(w_c)
     scale = np.where(abs_v > limits.max_speed_mps, np.minimum(1.0, limits.max_speed_mps / abs_v), 1.0)
     scale = np.where(abs_w > limits.max_turn_rate_radps,
@@ -372,11 +378,11 @@ class BatchPlannedPath:
         first = references[0]
         for other in references[1:]:
             if (other.limits.max_accel_mps2, other.limits.actuator_lag_s, other.limits.speed_smoothing_s,
-                    other.tau_s, other.free_lead_m, other.max_lead_m) != (
+                    other.tau_s, other.free_lead_m, other.max_lead_m, other.kappa_ahead_s) != (
                     first.limits.max_accel_mps2, first.limits.actuator_lag_s, first.limits.speed_smoothing_s,
-                    first.tau_s, first.free_lead_m, first.max_lead_m):
+                    first.tau_s, first.free_lead_m, first.max_lead_m, first.kappa_ahead_s):
                 raise ValueError("batch planned path: the references of one batch need the same acceleration, "
-                                 "lag, speed smoothing, start ramp and lead")
+                                 "lag, speed smoothing, start ramp, lead and curvature lead")
         pieces = [p for r in references for p in r.pieces]
         self._pieces = pieces
         counts = [len(r.pieces) for r in references]
@@ -420,6 +426,7 @@ class BatchPlannedPath:
         self._offset, self._count = np.array(offset, dtype=np.int64), np.array(count, dtype=np.int64)
         self._ds, self._length = np.array(ds), np.array(length)
         self.limits = first.limits
+        self.kappa_ahead_s = first.kappa_ahead_s
         self.length_m = first.smooth_length_m
         self._block_cache: dict[int, tuple[Array, Array, Array]] = {}
         self._blocks_table()
@@ -708,7 +715,7 @@ class BatchPlannedPath:
         else:
             self._v_r = self._v_r + (target - self._v_r) * (1.0 - math.exp(-dt_s / smoothing_s))
         self._d_piece = self._piece_of(np.minimum(np.maximum(self.s_d_m, 0.0), length), self._d_piece)
-        _, _, _, kappa = self._pose_kappa_at(np.minimum(self.s_d_m + self._v_r * self.limits.actuator_lag_s, length),
+        _, _, _, kappa = self._pose_kappa_at(np.minimum(self.s_d_m + self._v_r * self.kappa_ahead_s, length),
                                              want_pose=False, hint=self._d_piece)
         x, y, th, _ = self._pose_kappa_at(self.s_d_m, want_kappa=False, hint=self._d_piece)
         return BatchDesired(x, y, th, self._v_r, self._v_r * kappa, self.s_d_m >= length)
@@ -751,6 +758,27 @@ def _search_rows(starts: Array, shifted_starts: Array, s_m: Array, shift: float 
             break
         index = index + on
     return np.asarray(index, dtype=np.int64)
+
+
+class BatchPredictor:
+    """The pose predictor over the actuator's lag (:mod:`service.tracking.predictor`, as
+    :class:`service.tracking.tracker.Tracker` uses it), its model's twist per candidate."""
+
+    def __init__(self, lag_s: float, n: int) -> None:
+        self.params = PredictorParams.of(lag_s)
+        self.v_mps, self.w_radps = np.zeros(n), np.zeros(n)
+
+    def take(self, rows: IntArray) -> None:
+        self.v_mps, self.w_radps = self.v_mps[rows], self.w_radps[rows]
+
+    def predict(self, x_m: Array, y_m: Array, theta_rad: Array, u_v_mps: Array, u_w_radps: Array,
+                dt_s: float) -> tuple[Array, Array, Array]:
+        p = self.params
+        self.v_mps, self.w_radps = lagged_twist(self.v_mps, self.w_radps, u_v_mps, u_w_radps,
+                                                math.exp(-dt_s / p.lag_s))
+        x, y, theta = predict_pose(x_m, y_m, theta_rad, self.v_mps, self.w_radps, u_v_mps, u_w_radps, p,
+                                   np.cos, np.sin)
+        return x, y, wrap_angle_rad(theta)
 
 
 def _braking_speed(distance_m: Array, v_end_mps: float | Array, accel_mps2: float, lag_s: float) -> Array:
