@@ -14,6 +14,7 @@ import yaml
 
 from service.cli import main
 from service.config import DaemonConfig, parse_model
+from service.tracking.types import Pose2D
 
 CONFIG = {
     "rover": {"wheel_radius_m": 0.1, "track_width_m": 0.5, "actuator_lag_s": 0.05,
@@ -82,3 +83,62 @@ def test_ctrl_c_stops_the_search_cleanly(tmp_path: Path) -> None:
     else:
         assert process.returncode == 1
         assert "stopped before any candidate" in err
+
+
+def test_stopping_hopeless_candidates_early_changes_no_finalist_and_no_choice(tmp_path: Path,
+                                                                            monkeypatch: object) -> None:
+    """Stage 1 runs a first sample in full and stops the others once their cross-track error alone
+    is worse than the sample's Nth best: the search must end with the same finalists' figures and
+    the same choice as when every candidate runs to its end."""
+    import service.tune as tune_module
+    from service.config import load_daemon_config
+
+    config_path, path = write_rover(tmp_path)
+    config, _, _ = load_daemon_config(config_path)
+    # The path, and a start far off it (whose cross-track does not count: its runs stop with the others).
+    paths = [tune_module.path_from_file(path),
+             tune_module.TunePath("off", [(0.0, 0.0), (3.0, 0.0)], Pose2D(-1.0, 1.0, 3.0), starts_off_path=True)]
+    setattr_ = monkeypatch.setattr  # type: ignore[attr-defined]
+    setattr_(tune_module, "STAGE2_CANDIDATES", 6)
+    results = {}
+    for sample in (100, 10**9):
+        setattr_(tune_module, "FIRST_SAMPLE", sample)
+        result, _, stage1, _, top = tune_module.tune(config, "rover", paths, 150, 3, None, None, False)
+        results[sample] = (result, stage1, top)
+    pruned, full = results[100], results[10**9]
+    assert pruned[0].ruled_out_early >= 10  # the bound did stop candidates
+    assert full[0].ruled_out_early == 0
+    assert pruned[2].tolist() == full[2].tolist()  # the same finalists
+    assert pruned[0].chosen == full[0].chosen
+    assert pruned[0].current == full[0].current
+    assert pruned[0].candidate_steps < full[0].candidate_steps
+
+
+def test_a_search_split_into_shards_gives_each_candidate_the_figures_of_the_whole(tmp_path: Path) -> None:
+    """Candidates never interact: the stage-1 figures of two shards of the candidate table, each
+    searched alone (as on two machines), are those of the whole table searched at once."""
+    import numpy as np
+
+    import service.tune as tune_module
+    from service.config import load_daemon_config
+
+    config_path, path = write_rover(tmp_path)
+    config, _, _ = load_daemon_config(config_path)
+    rover = tune_module.Rover(config)
+    paths = [tune_module.path_from_file(path)]
+    candidates = tune_module.random_candidates(30, tune_module.current_gains(config), np.random.default_rng(4))
+    nominal = tune_module.variations(rover.lag_s)[:1]
+
+    def search(rows: np.ndarray) -> tune_module.Figures:
+        figures, complete, _ = tune_module.evaluate(rover, candidates.take(rows), paths, nominal,
+                                                    tune_module.Progress(1.0, False), [False])
+        assert complete
+        return figures
+
+    whole = search(np.arange(30))
+    shards = [np.arange(0, 30, 2), np.arange(1, 30, 2)]
+    for rows in shards:
+        part = search(rows)
+        for name, value in vars(part).items():
+            np.testing.assert_array_equal(value, getattr(whole, name)[rows], err_msg=name)
+    assert len(set(np.round(whole.objective_m, 9))) > 10  # different candidates, different figures
