@@ -19,7 +19,7 @@ import math
 import random
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -31,6 +31,7 @@ from service.tracking.batch import (
     BatchPathDistance,
     BatchPlannedPath,
     BatchPredictor,
+    BatchReference,
     BoolArray,
     IntArray,
     apply_limits,
@@ -46,8 +47,9 @@ from service.tracking.control import (
     DiscretePathController,
     NeurodynamicController,
 )
+from service.tracking.geometry import Polyline
 from service.tracking.limits import RoverLimits
-from service.tracking.paths import Reference, reference_path
+from service.tracking.paths import PlannedWaypointPath, Reference, reference_path
 from service.tracking.tracker import predictor_lag_of
 from service.tracking.types import Pose2D
 from sim.plant import PlantParams
@@ -120,6 +122,8 @@ class BatchPlant:
                                if noisy.any() else None)
         self._slip_draws = 0
         self._encoder_draws = 0
+        #: ``1 - exp(-dt / T)`` of the motor lag, for the step it was worked out for.
+        self._lag_factor: tuple[float, Array] | None = None
 
     def take(self, rows: IntArray) -> None:
         """Keep only these candidates' rows."""
@@ -130,6 +134,7 @@ class BatchPlant:
         for name in ("x_m", "y_m", "theta_rad", "left_radps", "right_radps", "left_pos_rad", "right_pos_rad",
                      "cmd_left", "cmd_right", "_ideal_rows", "_lag", "_trapezoid", "_seed_row"):
             setattr(self, name, getattr(self, name)[rows])
+        self._lag_factor = None
 
     def set_command(self, left_radps: Array, right_radps: Array) -> None:
         self.cmd_left, self.cmd_right = left_radps, right_radps
@@ -137,8 +142,11 @@ class BatchPlant:
     def _next_wheel_speed(self, current: Array, command: Array, dt_s: float) -> Array:
         p = self.p
         command = np.maximum(-p.max_wheel_speed_radps, np.minimum(p.max_wheel_speed_radps, command))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lagged = current + (command - current) * (1.0 - np.exp(-dt_s / p.motor_time_constant_s))
+        if self._lag_factor is None or self._lag_factor[0] != dt_s:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                self._lag_factor = (dt_s, 1.0 - np.exp(-dt_s / p.motor_time_constant_s))
+        with np.errstate(invalid="ignore"):
+            lagged = current + (command - current) * self._lag_factor[1]
         target = np.where(self._lag, lagged, command)
         max_change = p.max_wheel_accel_radps2 * dt_s
         return current + np.maximum(-max_change, np.minimum(max_change, target - current))
@@ -212,6 +220,13 @@ class BatchRun:
     #: The actuator lag the tracker predicts the pose over; None: the tracker's default
     #: (:func:`service.tracking.tracker.predictor_lag_of`), 0: none.
     predictor_lag_s: float | None = None
+    #: A candidate whose cross-track error against the path exceeds this stops there, marked
+    #: ``gave_up`` with its figures so far: a search that knows no such candidate can win spares
+    #: the rest of its run.
+    give_up_above_m: float = math.inf
+    #: Per candidate, who gives up with it: candidates of the same id (in any run of one lock step,
+    #: :func:`run_batches`) give up together, the first time one of them does.
+    give_up_together: IntArray | None = None
 
 
 @dataclass
@@ -234,6 +249,8 @@ class BatchResult:
     candidate_steps: int
     #: Recorded per step (when asked): name -> array of shape (steps, N).
     trace: dict[str, Array] = field(default_factory=dict)
+    #: Stopped by ``give_up_above_m`` (neither arrived nor failed); None when there was no such bound.
+    gave_up: BoolArray | None = None
 
 
 TRACE_NAMES = ("x_m", "y_m", "theta_rad", "true_x_m", "true_y_m", "true_theta_rad", "x_d_m", "y_d_m",
@@ -256,23 +273,100 @@ _FIGURES = ("steps", "end_t", "max_dv", "max_dw", "peak_a", "peak_aa", "peak_j",
             "rest_y")
 
 
-def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], None] | None,
+def run_batches(runs: Sequence[BatchRun], on_progress: Callable[[int, int], None] | None = None,
+                should_stop: Callable[[], bool] | None = None) -> list[BatchResult]:
+    """Several batch runs of one rover (the same step, goal tolerance, pose source, wheels and
+    controller law; each its own reference, start, duration and candidates) advanced in one lock
+    step: each result is what :func:`run_batch` gives for that run alone, and the cost of a step is
+    paid once for all of them. Runs on planned paths share the step; runs on other references
+    (section V's path, trajectories) are run one after another."""
+    if not runs:
+        return []
+    first = runs[0]
+    shared = all(isinstance(r.reference, PlannedWaypointPath) for r in runs) and all(
+        (r.dt_s, r.goal_tolerance_m, r.odometry, r.gains.kind, r.limits.wheel_radius_m, r.limits.track_width_m,
+         r.limits.min_turn_radius_m, r.plant.wheel_radius_m, r.plant.track_width_m, _predictor_lag_s(r))
+        == (first.dt_s, first.goal_tolerance_m, first.odometry, first.gains.kind, first.limits.wheel_radius_m,
+            first.limits.track_width_m, first.limits.min_turn_radius_m, first.plant.wheel_radius_m,
+            first.plant.track_width_m, _predictor_lag_s(first)) for r in runs)
+    if len(runs) == 1 or not shared:
+        results = []
+        for r in runs:
+            results.append(run_batch(r, on_progress=on_progress, should_stop=should_stop))
+            if should_stop is not None and should_stop():
+                break
+        return results
+    with np.errstate(all="ignore"):
+        merged = _run_batch(runs, False, on_progress, should_stop)
+    results, start = [], 0
+    for r in runs:
+        rows = slice(start, start + r.gains.n)
+        start += r.gains.n
+        part: dict[str, Any] = {name: None if value is None else value[rows] for name, value in vars(merged).items()
+                                if name not in ("trace", "candidate_steps")}
+        results.append(BatchResult(**part, candidate_steps=int(merged.steps[rows].sum())))
+    return results
+
+
+def _predictor_lag_s(run: BatchRun) -> float:
+    return predictor_lag_of(run.reference) if run.predictor_lag_s is None else run.predictor_lag_s
+
+
+def _concatenate(runs: Sequence[BatchRun]) -> tuple[BatchGains, BatchLimits, BatchPlantParams]:
+    """The candidates of several runs as one batch's rows."""
+    g, lim, p = [r.gains for r in runs], [r.limits for r in runs], [r.plant for r in runs]
+    gains = BatchGains(g[0].kind, *(np.concatenate([getattr(x, name) for x in g])
+                                     for name in ("k2", "k3", "A", "B", "D", "c1", "c2", "c3")))
+    def column(name: str) -> Array:
+        return np.concatenate([getattr(x, name) for x in lim])
+
+    limits = BatchLimits(column("max_speed_mps"), column("max_turn_rate_radps"), column("max_wheel_speed_radps"),
+                         column("max_accel_mps2"), column("max_ang_accel_radps2"), lim[0].wheel_radius_m,
+                         lim[0].track_width_m, lim[0].min_turn_radius_m)
+    plant = BatchPlantParams(p[0].wheel_radius_m, p[0].track_width_m, *(np.concatenate([getattr(x, name) for x in p])
+                             for name in _PLANT_COLUMNS))
+    return gains, limits, plant
+
+
+_PLANT_COLUMNS = ("motor_time_constant_s", "max_wheel_speed_radps", "max_wheel_accel_radps2", "slip_fraction",
+                  "slip_std", "encoder_counts_per_rev", "encoder_noise_rad", "seed")
+
+
+def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: Callable[[int, int], None] | None,
                should_stop: Callable[[], bool] | None) -> BatchResult:
-    n = run.gains.n
-    n_steps = math.floor(run.duration_s / run.dt_s + 1e-9)
-    reference = batch_reference(run.reference, n, run.dt_s, n_steps)
-    path = reference_path(run.reference)
-    distance = BatchPathDistance(path, n) if path is not None else None
-    controller = BatchController(run.gains)
-    lag_s = predictor_lag_of(run.reference) if run.predictor_lag_s is None else run.predictor_lag_s
+    runs = [runs] if isinstance(runs, BatchRun) else list(runs)
+    run = runs[0]
+    sizes = [r.gains.n for r in runs]
+    n = sum(sizes)
+    which = np.repeat(np.arange(len(runs)), sizes)
+    steps_of_run = [math.floor(r.duration_s / r.dt_s + 1e-9) for r in runs]
+    n_steps = max(steps_of_run)
+    if len(runs) == 1:
+        reference: BatchReference = batch_reference(run.reference, n, run.dt_s, n_steps)
+        path = reference_path(run.reference)
+        distance = BatchPathDistance(path, n) if path is not None else None
+        gains, limits, plant_params = run.gains, run.limits, run.plant
+        last_step = None
+    else:
+        planned = [r.reference for r in runs if isinstance(r.reference, PlannedWaypointPath)]
+        assert len(planned) == len(runs), "merged runs are all on planned paths (run_batches checks)"
+        reference = BatchPlannedPath(planned, n, which)
+        distance = BatchPathDistance([Polyline(r.points) for r in planned], n, which=which)
+        gains, limits, plant_params = _concatenate(runs)
+        last_step = np.array(steps_of_run)[which]
+    goal_x = np.broadcast_to(reference.goal_x_m, (n,)).copy()
+    goal_y = np.broadcast_to(reference.goal_y_m, (n,)).copy()
+    controller = BatchController(gains)
+    lag_s = _predictor_lag_s(run)
     predictor = BatchPredictor(lag_s, n) if lag_s > 0.0 else None
     if predictor is not None and isinstance(reference, BatchPlannedPath):
         reference.kappa_ahead_s = 0.0  # as PlannedWaypointPath.use_predicted_pose
-    limits = run.limits
-    start = run.initial_pose
-    plant = BatchPlant(run.plant, np.full(n, start.x_m), np.full(n, start.y_m), np.full(n, start.theta_rad), n_steps)
-    R, D_w = run.plant.wheel_radius_m, run.plant.track_width_m
-    odo_x, odo_y, odo_theta = np.full(n, start.x_m), np.full(n, start.y_m), np.full(n, start.theta_rad)
+    start_x = np.array([r.initial_pose.x_m for r in runs])[which]
+    start_y = np.array([r.initial_pose.y_m for r in runs])[which]
+    start_theta = np.array([r.initial_pose.theta_rad for r in runs])[which]
+    plant = BatchPlant(plant_params, start_x, start_y, start_theta, n_steps)
+    R, D_w = plant_params.wheel_radius_m, plant_params.track_width_m
+    odo_x, odo_y, odo_theta = start_x.copy(), start_y.copy(), start_theta.copy()
     last_left, last_right = plant.measured_wheel_positions_rad()
 
     # Per candidate still in the arrays (``index``: which candidate each row is); ``out``: every candidate.
@@ -280,8 +374,14 @@ def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], No
     running = np.ones(n, dtype=bool)
     arrived = np.zeros(n, dtype=bool)
     failed = np.zeros(n, dtype=bool)
+    ceiling = np.array([r.give_up_above_m for r in runs])[which]
+    gave_up = np.zeros(n, dtype=bool) if np.isfinite(ceiling).any() else None
+    together: IntArray | None = None
+    if gave_up is not None and all(r.give_up_together is not None for r in runs):
+        together = np.concatenate([np.asarray(r.give_up_together, dtype=np.int64) for r in runs])
+        hopeless = np.zeros(int(together.max()) + 1, dtype=bool)
     f = {name: np.zeros(n) for name in _FIGURES}
-    f["rest_x"][:], f["rest_y"][:] = start.x_m, start.y_m
+    f["rest_x"][:], f["rest_y"][:] = start_x, start_y
     out = {name: value.copy() for name, value in f.items()}
     v_prev, w_prev = np.zeros(n), np.zeros(n)
     accel_prev = np.zeros(n)
@@ -291,6 +391,8 @@ def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], No
     done_steps = 0
     for k in range(n_steps + 1):
         t_s = k * run.dt_s
+        if last_step is not None:  # a run whose time is up stops counting
+            running &= last_step >= k
         dt_s = 0.0 if last_t is None else t_s - last_t
         if run.odometry:
             left, right = plant.measured_wheel_positions_rad()
@@ -312,25 +414,33 @@ def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], No
             failed[index[bad & running]] = True
             running &= ~bad
             v_c, w_c = np.where(bad, 0.0, v_c), np.where(bad, 0.0, w_c)
-        # The figures of service.tracking.metrics, for the candidates still running.
+        # The figures of service.tracking.metrics, for the candidates still running (the others' are final).
         dv_signed = v_c - v_prev
         dv, dw = np.abs(dv_signed), np.abs(w_c - w_prev)
-        np.maximum(f["max_dv"], np.where(running, dv, 0.0), out=f["max_dv"])
-        np.maximum(f["max_dw"], np.where(running, dw, 0.0), out=f["max_dw"])
+        np.maximum(f["max_dv"], dv, out=f["max_dv"], where=running)
+        np.maximum(f["max_dw"], dw, out=f["max_dw"], where=running)
         if dt_s > 0.0:
-            np.maximum(f["peak_a"], np.where(running, dv / dt_s, 0.0), out=f["peak_a"])
-            np.maximum(f["peak_aa"], np.where(running, dw / dt_s, 0.0), out=f["peak_aa"])
+            np.maximum(f["peak_a"], dv / dt_s, out=f["peak_a"], where=running)
+            np.maximum(f["peak_aa"], dw / dt_s, out=f["peak_aa"], where=running)
             accel = dv_signed / dt_s
             if have_accel:
-                np.maximum(f["peak_j"], np.where(running, np.abs(accel - accel_prev) / dt_s, 0.0), out=f["peak_j"])
+                np.maximum(f["peak_j"], np.abs(accel - accel_prev) / dt_s, out=f["peak_j"], where=running)
             accel_prev, have_accel = accel, True
         if distance is not None:
             d = distance.distance(x, y)
-            f["sum_sq"] += np.where(running, d * d, 0.0)
-            np.maximum(f["max_xt"], np.where(running, d, 0.0), out=f["max_xt"])
+            np.add(f["sum_sq"], d * d, out=f["sum_sq"], where=running)
+            np.maximum(f["max_xt"], d, out=f["max_xt"], where=running)
+            if gave_up is not None:
+                over = running & (f["max_xt"] > ceiling)
+                if together is not None:
+                    hopeless[together[over]] = True
+                    over = running & hopeless[together]
+                gave_up[index[over]] = True
+                running &= ~over
         f["steps"] += running
-        f["end_t"] = np.where(running, t_s, f["end_t"])
-        f["rest_x"], f["rest_y"] = np.where(running, plant.x_m, f["rest_x"]), np.where(running, plant.y_m, f["rest_y"])
+        np.copyto(f["end_t"], t_s, where=running)
+        np.copyto(f["rest_x"], plant.x_m, where=running)
+        np.copyto(f["rest_y"], plant.y_m, where=running)
         v_prev, w_prev = v_c, w_c
         last_t = t_s
         if record:
@@ -339,13 +449,17 @@ def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], No
                                    strict=True):
                 trace[name].append(np.where(running, value, np.nan))
         done_steps += int(running.sum())
-        # The run ends at rest within the goal tolerance, as the rover measures itself.
-        ground_v, ground_w = twist_from_wheel_speeds(plant.left_radps, plant.right_radps, R, D_w)
-        near = np.hypot(reference.goal_x_m - x, reference.goal_y_m - y) < run.goal_tolerance_m
-        stopped = (np.abs(v_c) < STOPPED_MPS) & (np.abs(ground_v) < STOPPED_MPS) & (np.abs(ground_w) < STOPPED_RADPS)
-        now_arrived = running & desired.finished & near & stopped
-        arrived[index[now_arrived]] = True
-        running &= ~now_arrived
+        # The run ends at rest within the goal tolerance, as the rover measures itself (only a
+        # candidate whose reference has finished can).
+        ending = running & desired.finished
+        if ending.any():
+            ground_v, ground_w = twist_from_wheel_speeds(plant.left_radps, plant.right_radps, R, D_w)
+            near = np.hypot(reference.goal_x_m - x, reference.goal_y_m - y) < run.goal_tolerance_m
+            stopped = ((np.abs(v_c) < STOPPED_MPS) & (np.abs(ground_v) < STOPPED_MPS)
+                       & (np.abs(ground_w) < STOPPED_RADPS))
+            now_arrived = ending & near & stopped
+            arrived[index[now_arrived]] = True
+            running &= ~now_arrived
         if not running.any() or (should_stop is not None and should_stop()):
             break
         if on_progress is not None and k % 200 == 0:
@@ -368,18 +482,22 @@ def _run_batch(run: BatchRun, record: bool, on_progress: Callable[[int, int], No
                 predictor.take(rows)
             plant.take(rows)
             limits = limits.take(rows)
+            ceiling = ceiling[rows]
+            if together is not None:
+                together = together[rows]
+            if last_step is not None:
+                last_step = last_step[rows]
             if distance is not None:
                 distance.take(rows)
     for name, value in f.items():
         out[name][index] = value
     rms = np.sqrt(out["sum_sq"] / out["steps"])
-    goal_x, goal_y = reference.goal_x_m, reference.goal_y_m
     return BatchResult(
         steps=out["steps"], arrived=arrived, failed=failed, end_t_s=out["end_t"], max_dv_per_step_mps=out["max_dv"],
         max_dw_per_step_radps=out["max_dw"], peak_accel_mps2=out["peak_a"], peak_ang_accel_radps2=out["peak_aa"],
         peak_jerk_mps3=out["peak_j"], path_cross_track_rms_m=rms if distance is not None else np.full(n, np.nan),
         path_cross_track_max_m=out["max_xt"] if distance is not None else np.full(n, np.nan),
-        rest_m=np.hypot(goal_x - out["rest_x"], goal_y - out["rest_y"]), candidate_steps=done_steps,
+        rest_m=np.hypot(goal_x - out["rest_x"], goal_y - out["rest_y"]), candidate_steps=done_steps, gave_up=gave_up,
         trace={name: np.array(values) for name, values in trace.items()})
 
 
