@@ -162,8 +162,9 @@ SIM_FAULTS = [
     ("silent-right", "pose stale|node 1 (right): no heartbeat"),
     ("idle-left", "left closed-loop control on its own"),
     ("idle-right", "left closed-loop control on its own"),
-    ("reboot-left", "pose stale"),  # a rebooting axis is silent for a second
-    ("reboot-right", "pose stale"),
+    # A rebooting axis is silent for a second, as a silent node is: the same two limits race.
+    ("reboot-left", "pose stale|node 0 (left): no heartbeat"),
+    ("reboot-right", "pose stale|node 1 (right): no heartbeat"),
 ]
 
 CASES: list[Case] = [
