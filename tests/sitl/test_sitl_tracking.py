@@ -55,12 +55,18 @@ class Watcher(threading.Thread):
         self.track = Track()
         self.stop_event = threading.Event()
         self.lock = threading.Lock()
+        self.disconnects = 0
 
     def run(self) -> None:
         while not self.stop_event.is_set():
-            with self.lock:
-                msg = self.link.recv_match(type=["LOCAL_POSITION_NED", "HEARTBEAT", "MISSION_ITEM_REACHED"],
-                                           blocking=True, timeout=0.2)
+            try:
+                with self.lock:
+                    msg = self.link.recv_match(type=["LOCAL_POSITION_NED", "HEARTBEAT", "MISSION_ITEM_REACHED"],
+                                               blocking=True, timeout=0.2)
+            except OSError:  # the autopilot restarted: pymavlink reconnects (autoreconnect) and re-raises
+                self.disconnects += 1
+                time.sleep(0.2)
+                continue
             if msg is None:
                 continue
             now = time.monotonic()
@@ -385,6 +391,8 @@ def test_an_autopilot_restart_mid_run_is_a_failsafe_named_as_a_reboot(tmp_path: 
         assert "autopilot rebooted" in summary.failsafes[0], summary.failsafes
         assert "took over" not in summary.failsafes[0], summary.failsafes
         restarted_at = max(t for t, mode in track.modes if mode == MODE_GUIDED)
+        # The observer reconnected to the fresh autopilot and saw its modes, none of them GUIDED.
+        assert any(t > restarted_at for t, _ in track.modes), track.modes
         assert all(mode != MODE_GUIDED for t, mode in track.modes if t > restarted_at), track.modes
     finally:
         router.close()
