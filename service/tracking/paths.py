@@ -508,6 +508,9 @@ class PlannedWaypointPath(WaypointPath):
         self.limits = limits
         self.polyline = Polyline(self.points)
         self.pieces = smoothed_pieces(self.polyline, limits)
+        if not self.pieces:  # every straight left out as too short, and no corner
+            raise ValueError(f"a planned waypoint path needs a leg longer than 1e-06 m or a corner; got "
+                             f"{len(self.points)} points over {self.length_m:.3g} m")
         self.smooth_length_m = self.pieces[-1].s_end_m
         self.caps_mps = [corner_speed_mps(p.kappa_radpm, limits) for p in self.pieces]
         # A rover that lags by T trails its desired point by about v0 T at cruise: that much is free.

@@ -275,3 +275,20 @@ def test_a_rover_at_the_joint_of_two_pieces_is_on_the_earlier_so_it_stays_in_the
     # first piece, at the joint (its closest point never moves back).
     path._project_robot_smooth(Pose2D(0.5, 0.4, 0.0))
     assert (path.s_robot_m, path._robot_piece) == (1.0, 0)
+
+
+# --- a planned path with nothing to smooth ------------------------------------------------------
+
+
+@pytest.mark.parametrize("points", [[(0.0, 0.0), (1e-6, 0.0)], [(0.0, 0.0), (5e-7, 0.0), (1e-6, 0.0)]])
+def test_a_planned_path_of_no_leg_longer_than_a_micrometre_and_no_corner_is_refused_by_name(
+        points: list[tuple[float, float]]) -> None:
+    # The smoothed path keeps straights longer than 1e-6 m only: here nothing is left to follow.
+    with pytest.raises(ValueError, match=r"^a planned waypoint path needs a leg longer than 1e-06 m or a corner; "
+                                         rf"got {len(points)} points over 1e-06 m$"):
+        PlannedWaypointPath(points, 1.0, 0.0, LIMITS)
+
+
+def test_a_planned_path_just_longer_than_a_micrometre_is_one_straight() -> None:
+    path = PlannedWaypointPath([(0.0, 0.0), (2e-6, 0.0)], 1.0, 0.0, LIMITS)
+    assert len(path.pieces) == 1 and path.smooth_length_m == 2e-6
