@@ -149,6 +149,9 @@ def test_corner_curvature_ramps_holds_and_ramps_down() -> None:
     assert corner_curvature(0.6, 2.0, 0.0, 0.5) == 0.0
     # Before the start with no ramps: the peak, not a division by the zero ramp.
     assert corner_curvature(-0.1, 2.0, 0.0, 0.5) == 2.0
+    # At the end of a ramp the curvature is the peak itself, not the ramp's rounding of it
+    # (0.1 * 3 / 3 is 0.10000000000000002 in floats).
+    assert corner_curvature(3.0, 0.1, 3.0, 1.0) == 0.1
 
 
 def test_transition_length_is_v_squared_kappa_over_alpha() -> None:
