@@ -1,0 +1,453 @@
+"""The array form of the tracker (:mod:`service.tracking.batch`), by what it computes: every
+candidate of a mixed batch (its own gains, limits, rover, state) equals the scalar core's answer
+for it (the scalar functions are tested on their own, by hand), and a few values worked by hand.
+Nothing here reads the batch's private state, so a faster rewrite of it is held to the same."""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import pytest
+
+from service.tracking import batch
+from service.tracking.batch import (
+    BatchController,
+    BatchGains,
+    BatchLimits,
+    BatchPathDistance,
+    BatchPlannedPath,
+    BatchTrajectory,
+    BatchWaypointPath,
+    batch_reference,
+)
+from service.tracking.control import (
+    BacksteppingController,
+    BacksteppingGains,
+    Controller,
+    DiscretePathController,
+    LocalError,
+    NeurodynamicController,
+    NeurodynamicGains,
+    ShuntingParams,
+    local_error,
+    shunting_step,
+)
+from service.tracking.geometry import PathTracker, Polyline
+from service.tracking.kinematics import integrate_arc, twist_from_wheel_speeds, wheel_speeds_from_twist
+from service.tracking.limits import RoverLimits, apply_limits
+from service.tracking.paths import Circle, Line, PlannedWaypointPath, TimeWarp, Trajectory, WaypointPath
+from service.tracking.speed_profile import ProfileLimits
+from service.tracking.types import Pose2D, Twist2D, WheelSpeeds, wrap_angle_rad
+
+EXACT = {"rel": 1e-12, "abs": 1e-12}
+PLANNED_LIMITS = ProfileLimits(max_speed_mps=1.0, max_turn_rate_radps=5.0, max_wheel_rim_mps=1.2,
+                               track_width_m=0.4, max_accel_mps2=0.5, max_ang_accel_radps2=2.0, actuator_lag_s=0.1)
+
+
+def arr(values: Sequence[float]) -> batch.Array:
+    return np.array(values, dtype=np.float64)
+
+
+# --- angles, the local error, the shunting neuron --------------------------------------------------
+
+
+def test_angles_wrap_as_the_scalar_wrap_does() -> None:
+    angles = [-7.0, -math.pi, -3.0, -1e-9, 0.0, 1.0, 3.0, math.pi, 4.0, 7.5, 20.0]
+    got = batch.wrap_angle_rad(arr(angles))
+    assert got.tolist() == pytest.approx([wrap_angle_rad(a) for a in angles], **EXACT)
+    assert got[7] == -math.pi and got[8] == pytest.approx(4.0 - 2.0 * math.pi)  # by hand: [-pi, pi)
+
+
+def test_each_candidates_local_error_is_the_scalar_one() -> None:
+    current = [(0.0, 0.0, 0.0), (1.0, -2.0, 2.5), (-3.0, 0.5, -1.0), (2.0, 2.0, 3.1)]
+    desired = [(1.0, 0.0, 0.5), (0.0, 1.0, -2.9), (-3.0, -0.5, 1.0), (2.5, 1.0, -3.1)]
+    e_D, e_L, e_theta = batch.local_error(*(arr([c[i] for c in current]) for i in range(3)),
+                                          *(arr([d[i] for d in desired]) for i in range(3)))
+    for i, (c, d) in enumerate(zip(current, desired, strict=True)):
+        want = local_error(Pose2D(*c), Pose2D(*d))
+        assert (e_D[i], e_L[i], e_theta[i]) == pytest.approx((want.e_D, want.e_L, want.e_theta), **EXACT)
+    # By hand: the first desired point is 1 m straight ahead; the heading error is 0.5.
+    assert (e_D[0], e_L[0], e_theta[0]) == pytest.approx((1.0, 0.0, 0.5), **EXACT)
+
+
+def test_each_candidates_neuron_steps_as_the_scalar_one_with_its_own_parameters() -> None:
+    x, u = arr([0.0, 0.3, -0.2, 1.5, -2.0]), arr([1.0, -2.0, 0.0, 4.0, -0.5])
+    A, B, D = arr([1.0, 2.0, 5.0, 0.5, 3.0]), arr([1.0, 3.0, 1.0, 2.0, 0.5]), arr([1.0, 0.5, 2.0, 4.0, 3.0])
+    for dt in (0.0, 0.01, 0.4, 10.0):
+        got = batch.shunting_step(x, u, A, B, D, dt)
+        for i in range(x.size):
+            want = shunting_step(float(x[i]), float(u[i]), ShuntingParams(float(A[i]), float(B[i]), float(D[i])), dt)
+            assert got[i] == pytest.approx(want, **EXACT)
+    # By hand, A = B = D = 1 from rest: u = 1 decays toward 1/2 at rate 2, u = -2 toward -2/3 at rate 3.
+    one = np.ones(2)
+    got = batch.shunting_step(np.zeros(2), arr([1.0, -2.0]), one, one, one, math.log(2.0) / 2.0)
+    assert got.tolist() == pytest.approx([0.5 - 0.5 / 2.0, -2.0 / 3.0 + (2.0 / 3.0) * 2.0 ** (-1.5)], **EXACT)
+
+
+# --- gains and controllers ---------------------------------------------------------------------------
+
+
+def test_neuro_gains_broadcast_a_single_value_to_every_candidate() -> None:
+    gains = BatchGains.neuro("discrete", np.array(2.0), arr([1.0, 2.0, 3.0]), np.array(5.0), np.array(3.0),
+                             arr([3.0, 3.0, 1.0]))
+    assert gains.n == 3 and gains.kind == "discrete"
+    assert gains.k2.tolist() == [2.0, 2.0, 2.0] and gains.k3.tolist() == [1.0, 2.0, 3.0]
+    assert gains.A.tolist() == [5.0] * 3 and gains.B.tolist() == [3.0] * 3 and gains.D.tolist() == [3.0, 3.0, 1.0]
+    kept = gains.take(np.array([2, 0]))
+    assert kept.n == 2 and kept.k3.tolist() == [3.0, 1.0] and kept.D.tolist() == [1.0, 3.0]
+    back = BatchGains.backstepping(arr([1.0, 2.0]), np.array(3.0), arr([4.0, 5.0]))
+    assert back.kind == "backstepping" and back.n == 2
+    assert (back.c1.tolist(), back.c2.tolist(), back.c3.tolist()) == ([1.0, 2.0], [3.0, 3.0], [4.0, 5.0])
+    assert back.take(np.array([1])).c1.tolist() == [2.0]
+
+
+@pytest.mark.parametrize("field", ["k2", "k3", "A", "B", "D"])
+@pytest.mark.parametrize("bad", [0.0, -1.0, math.nan, math.inf])
+def test_every_neuro_gain_must_be_finite_and_positive_in_every_candidate(field: str, bad: float) -> None:
+    values = {name: arr([1.0, 2.0, 3.0]) for name in ("k2", "k3", "A", "B", "D")}
+    values[field][1] = bad
+    with pytest.raises(ValueError, match=rf"^BatchGains\.{field} must be finite and > 0$"):
+        BatchGains.neuro("neurodynamic", values["k2"], values["k3"], values["A"], values["B"], values["D"])
+
+
+ERRORS = [  # per step, per candidate: (e_D, e_L, e_theta, v_d, w_d, dt)
+    [(0.5, -0.2, 0.3, 0.8, 0.1), (-0.3, 0.4, -1.0, 0.5, -0.2), (2.0, 1.0, 2.5, 1.2, 0.0)],
+    [(0.4, -0.1, 0.2, 0.8, 0.1), (-0.2, 0.3, -0.8, 0.6, -0.1), (1.5, 0.5, 2.0, 1.0, 0.3)],
+    [(0.1, 0.0, -0.1, 0.7, 0.0), (0.0, 0.2, -0.5, 0.6, 0.0), (1.0, 0.2, 1.0, 0.9, 0.2)],
+    [(0.0, 0.05, 0.0, 0.5, -0.3), (0.1, 0.1, -0.2, 0.4, 0.1), (0.5, 0.1, 0.5, 0.8, 0.1)],
+]
+DTS = [0.0, 0.05, 0.1, 0.02]
+
+
+def run_controllers(gains: BatchGains, scalars: list[Controller]) -> None:
+    controller = BatchController(gains)
+    for errors, dt in zip(ERRORS, DTS, strict=True):
+        columns = [arr([e[i] for e in errors]) for i in range(5)]
+        v_c, w_c = controller.step(*columns, dt)
+        for i, (e, scalar) in enumerate(zip(errors, scalars, strict=True)):
+            want = scalar.step(LocalError(e[0], e[1], e[2]), e[3], e[4], dt)
+            assert (v_c[i], w_c[i]) == pytest.approx((want.v_c, want.w_c), **EXACT)
+
+
+@pytest.mark.parametrize("kind", ["discrete", "neurodynamic"])
+def test_each_neuro_candidate_is_its_own_scalar_controller(kind: str) -> None:
+    k2, k3, A, B, D = [2.0, 1.0, 4.0], [3.0, 6.0, 1.0], [5.0, 2.0, 10.0], [3.0, 1.0, 2.0], [3.0, 4.0, 0.5]
+    gains = BatchGains.neuro(kind, arr(k2), arr(k3), arr(A), arr(B), arr(D))  # type: ignore[arg-type]
+    cls = DiscretePathController if kind == "discrete" else NeurodynamicController
+    scalars: list[Controller] = [cls(NeurodynamicGains(k2[i], k3[i], ShuntingParams(A[i], B[i], D[i])))
+                                 for i in range(3)]
+    run_controllers(gains, scalars)
+
+
+def test_each_backstepping_candidate_is_its_own_scalar_controller() -> None:
+    c1, c2, c3 = [1.0, 3.0, 0.5], [2.0, 5.0, 1.0], [3.0, 1.0, 2.0]
+    scalars: list[Controller] = [BacksteppingController(BacksteppingGains(c1[i], c2[i], c3[i])) for i in range(3)]
+    run_controllers(BatchGains.backstepping(arr(c1), arr(c2), arr(c3)), scalars)
+
+
+def test_the_discrete_controller_by_hand_over_its_first_two_steps() -> None:
+    # Neurons at rest; the first step (dt = 0) holds them there: v_c = v_r cos 0, w_c = w_d + k2 v_r e_L.
+    controller = BatchController(BatchGains.neuro("discrete", *(np.array(g) for g in (2.0, 3.0, 1.0, 1.0, 1.0))))
+    v_c, w_c = controller.step(arr([1.0]), arr([0.5]), arr([0.3]), arr([0.8]), arr([0.1]), 0.0)
+    assert (v_c[0], w_c[0]) == pytest.approx((0.8, 0.1 + 2.0 * 0.8 * 0.5), **EXACT)
+    # Then both neurons step with the held inputs (e_D = 1, e_theta = 0.3) over ln 2 / 2.
+    dt = math.log(2.0) / 2.0
+    v_s = 0.5 * (1.0 - 0.5)  # rate 2, towards 1/2: exp(-2 dt) = 1/2
+    beta = (0.3 / 1.3) * (1.0 - 2.0 ** (-0.65))  # rate 1.3, towards 0.3 / 1.3
+    v_c, w_c = controller.step(arr([0.0]), arr([0.0]), arr([0.0]), arr([0.8]), arr([0.0]), dt)
+    assert (v_c[0], w_c[0]) == pytest.approx((v_s + 0.8 * math.cos(beta), 3.0 * 0.8 * math.sin(beta)), **EXACT)
+
+
+def test_a_controller_that_keeps_some_candidates_runs_them_on_as_before() -> None:
+    k2, k3 = [2.0, 1.0, 4.0], [3.0, 6.0, 1.0]
+    gains = BatchGains.neuro("discrete", arr(k2), arr(k3), arr([5.0, 2.0, 10.0]), np.array(3.0), np.array(3.0))
+    controller = BatchController(gains)
+    scalars = [DiscretePathController(NeurodynamicGains(k2[i], k3[i], ShuntingParams([5.0, 2.0, 10.0][i], 3.0, 3.0)))
+               for i in range(3)]
+    for step, (errors, dt) in enumerate(zip(ERRORS, DTS, strict=True)):
+        if step == 2:
+            controller.take(np.array([2, 0]))  # the middle candidate ended
+            scalars = [scalars[2], scalars[0]]
+        rows = [errors[2], errors[0]] if step >= 2 else errors
+        v_c, w_c = controller.step(*[arr([e[i] for e in rows]) for i in range(5)], dt)
+        for i, (e, scalar) in enumerate(zip(rows, scalars, strict=True)):
+            want = scalar.step(LocalError(e[0], e[1], e[2]), e[3], e[4], dt)
+            assert (v_c[i], w_c[i]) == pytest.approx((want.v_c, want.w_c), **EXACT)
+
+
+# --- the rover's limits --------------------------------------------------------------------------------
+
+INF = math.inf
+#: One candidate per case: which limit acts (or none), each with its own limits.
+LIMIT_CASES = [
+    # (v_c, w_c, v_prev, w_prev, max_speed, max_turn, max_wheel, max_accel, max_ang_accel)
+    (0.5, 0.2, 0.45, 0.2, 1.0, 1.0, 20.0, 2.0, 2.0),  # none acts
+    (2.0, 0.5, 2.0, 0.5, 1.0, 5.0, 100.0, INF, INF),  # the speed
+    (-2.0, 0.5, -2.0, 0.5, 1.5, 5.0, 100.0, INF, INF),  # the speed, backwards
+    (0.5, 3.0, 0.5, 3.0, INF, 1.0, 100.0, INF, INF),  # the turn rate
+    (0.5, -3.0, 0.5, -3.0, INF, 2.0, 100.0, INF, INF),  # the turn rate, the other way
+    (1.0, 2.0, 1.0, 2.0, INF, INF, 10.0, INF, INF),  # the faster wheel: (1 + 0.25 * 2) / 0.1 = 15 rad/s
+    (2.0, 0.5, 2.0, 0.5, 1.0, 0.2, 100.0, INF, INF),  # speed and turn rate: the turn rate's factor is smaller
+    (1.0, 0.0, 0.0, 0.0, INF, INF, INF, 2.0, INF),  # the acceleration
+    (-1.0, 0.0, 0.0, 0.0, INF, INF, INF, 2.0, INF),  # the deceleration
+    (0.0, 1.0, 0.0, 0.0, INF, INF, INF, INF, 5.0),  # the angular acceleration
+    (1.0, 1.0, 0.0, 0.0, INF, INF, INF, 5.0, 2.0),  # both accelerations: the angular one's fraction is smaller
+    (1.0, 1.0, 0.0, 0.0, INF, INF, INF, 2.0, 5.0),  # both: the linear one's fraction is smaller
+    (0.5, 0.2, 0.5, 0.2, 0.5, 0.2, 7.0, 0.1, 0.1),  # every limit exactly at its bound: none acts
+]
+
+
+def test_each_candidate_is_limited_by_its_own_limits_as_the_scalar_limiter_does() -> None:
+    dt = 0.1
+    columns = [arr([case[i] for case in LIMIT_CASES]) for i in range(9)]
+    limits = BatchLimits(*columns[4:], wheel_radius_m=0.1, track_width_m=0.5)
+    v, w = batch.apply_limits(columns[0], columns[1], columns[2], columns[3], dt, limits)
+    for i, case in enumerate(LIMIT_CASES):
+        scalar_limits = RoverLimits(*case[4:], wheel_radius_m=0.1, track_width_m=0.5)
+        want = apply_limits(case[0], case[1], Twist2D(case[2], case[3]), dt, scalar_limits).twist
+        assert (v[i], w[i]) == pytest.approx((want.v_mps, want.w_radps), **EXACT), f"case {i}"
+    by_hand = [(0.5, 0.2), (1.0, 0.25), (-1.5, 0.375), (0.5 / 3.0, 1.0), (0.5 / 1.5, -2.0), (2.0 / 3.0, 4.0 / 3.0),
+               (0.8, 0.2), (0.2, 0.0), (-0.2, 0.0), (0.0, 0.5), (0.2, 0.2), (0.2, 0.2), (0.5, 0.2)]
+    assert v.tolist() == pytest.approx([h[0] for h in by_hand], **EXACT)
+    assert w.tolist() == pytest.approx([h[1] for h in by_hand], **EXACT)
+
+
+def test_the_limits_of_the_candidates_kept_are_theirs() -> None:
+    limits = BatchLimits(arr([1.0, 2.0, 3.0]), arr([4.0, 5.0, 6.0]), arr([7.0, 8.0, 9.0]), arr([1.5, 2.5, 3.5]),
+                         arr([0.5, 0.6, 0.7]), wheel_radius_m=0.2, track_width_m=0.6)
+    kept = limits.take(np.array([2, 0]))
+    assert kept.max_speed_mps.tolist() == [3.0, 1.0] and kept.max_turn_rate_radps.tolist() == [6.0, 4.0]
+    assert kept.max_wheel_speed_radps.tolist() == [9.0, 7.0] and kept.max_accel_mps2.tolist() == [3.5, 1.5]
+    assert kept.max_ang_accel_radps2.tolist() == [0.7, 0.5]
+    assert (kept.wheel_radius_m, kept.track_width_m) == (0.2, 0.6)
+
+
+# --- kinematics --------------------------------------------------------------------------------------------
+
+
+def test_wheel_speeds_and_back_as_the_scalar_kinematics() -> None:
+    v, w = arr([1.0, -0.5, 0.0, 2.0]), arr([0.0, 1.0, -2.0, 0.3])
+    left, right = batch.wheel_speeds_from_twist(v, w, 0.1, 0.5)
+    for i in range(v.size):
+        want = wheel_speeds_from_twist(float(v[i]), float(w[i]), 0.1, 0.5)
+        assert (left[i], right[i]) == pytest.approx((want.left_radps, want.right_radps), **EXACT)
+    assert (left[1], right[1]) == pytest.approx((-2.5, -7.5), **EXACT)  # by hand: (v +- 0.25 w) / 0.1
+    v_back, w_back = batch.twist_from_wheel_speeds(left, right, 0.1, 0.5)
+    for i in range(v.size):
+        twist = twist_from_wheel_speeds(WheelSpeeds(float(left[i]), float(right[i])), 0.1, 0.5)
+        assert (v_back[i], w_back[i]) == pytest.approx((twist.v_mps, twist.w_radps), **EXACT)
+    assert v_back.tolist() == pytest.approx(v.tolist(), **EXACT)
+    assert w_back.tolist() == pytest.approx(w.tolist(), **EXACT)
+
+
+def test_each_candidate_moves_along_its_arc_as_the_scalar_unicycle() -> None:
+    # Straight, a turn too small for sin(x)/x (the series), turns both ways, backwards, across +-pi.
+    x, y, th = arr([0.0, 1.0, -2.0, 0.5, 3.0, 0.0]), arr([0.0, 2.0, 1.0, -1.0, 0.0, 0.0]), \
+        arr([0.0, 1.0, -2.0, 3.0, -3.1, 0.2])
+    v, w = arr([1.0, 0.7, 1.5, -0.8, 2.0, 1.0]), arr([0.0, 1e-6, 2.0, -1.5, -1.0, math.pi])
+    dt = 0.5
+    got_x, got_y, got_th = batch.integrate_arc(x, y, th, v, w, dt)
+    for i in range(x.size):
+        want = integrate_arc(Pose2D(float(x[i]), float(y[i]), float(th[i])), float(v[i]), float(w[i]), dt)
+        assert (got_x[i], got_y[i], got_th[i]) == pytest.approx((want.x_m, want.y_m, want.theta_rad), **EXACT)
+    # By hand: a half turn at pi rad/s for 0.5 s from heading 0.2 is a quarter circle of radius 1/pi.
+    chord = 2.0 / math.pi * math.sin(math.pi / 4.0)
+    assert (got_x[5], got_y[5], got_th[5]) == pytest.approx(
+        (chord * math.cos(0.2 + math.pi / 4.0), chord * math.sin(0.2 + math.pi / 4.0), 0.2 + math.pi / 2.0), **EXACT)
+
+
+# --- references -------------------------------------------------------------------------------------------
+
+
+def test_a_trajectory_is_tabulated_by_the_scalar_reference_for_every_candidate() -> None:
+    dt, n_steps = 0.25, 16  # to 4 s, past its 3 s duration
+    reference = Trajectory(Circle(1.0, -1.0, 2.0, 0.3, 0.5), TimeWarp(tau_s=0.5, tau2_s=0.4, duration_s=3.0))
+    table = BatchTrajectory(reference, 3, dt, n_steps)
+    assert (table.goal_x_m, table.goal_y_m) == pytest.approx((reference.goal.x_m, reference.goal.y_m), **EXACT)
+    robots = np.zeros(3)
+    for k in range(n_steps + 1):
+        got = table.sample(k, k * dt, dt, robots, robots)
+        want = reference.sample(k * dt, Pose2D(0.0, 0.0, 0.0))
+        for name, value in (("x_m", want.pose.x_m), ("y_m", want.pose.y_m), ("theta_rad", want.pose.theta_rad),
+                            ("v_d", want.v_d), ("w_d", want.w_d)):
+            assert getattr(got, name).tolist() == pytest.approx([value] * 3, **EXACT), (k, name)
+        assert got.finished.tolist() == [want.finished] * 3
+        assert want.finished == (k * dt >= 3.0)
+    table.take(np.array([1]))
+    assert table.sample(2, 0.5, dt, np.zeros(1), np.zeros(1)).x_m.size == 1
+
+
+def sample_both(scalars: Sequence[WaypointPath], batched: batch.BatchReference, dt: float,
+                robots_per_step: Sequence[Sequence[tuple[float, float]]]) -> list[list[tuple[float, ...]]]:
+    """Sample the batch and each candidate's scalar path with the same robots; check them equal;
+    the scalar states per step."""
+    states = []
+    for k, robots in enumerate(robots_per_step):
+        t = k * dt
+        x, y = arr([r[0] for r in robots]), arr([r[1] for r in robots])
+        got = batched.sample(k, t, 0.0 if k == 0 else dt, x, y)
+        row = []
+        for i, (scalar, robot) in enumerate(zip(scalars, robots, strict=True)):
+            want = scalar.sample(t, Pose2D(robot[0], robot[1], 0.0))
+            expected = (want.pose.x_m, want.pose.y_m, want.pose.theta_rad, want.v_d, want.w_d)
+            actual = (got.x_m[i], got.y_m[i], got.theta_rad[i], got.v_d[i], got.w_d[i])
+            assert actual == pytest.approx(expected, **EXACT), (k, i)
+            assert bool(got.finished[i]) == want.finished, (k, i)
+            row.append((*expected, float(want.finished)))
+        states.append(row)
+    return states
+
+
+def robot_walks(n_steps: int) -> list[list[tuple[float, float]]]:
+    """Three rovers on an L of 4 m legs: one on the path at 0.8 m/s, one lagging beside it, one
+    that cuts the corner to the second leg early (searched only once the point is there)."""
+    out = []
+    for k in range(n_steps):
+        s = 0.08 * k
+        on = (s, 0.0) if s <= 4.0 else (4.0, min(s - 4.0, 4.0))
+        lag = (0.5 * s, 0.3)
+        cut = (min(0.1 * k, 4.3), 0.0 if k < 20 else min(0.1 * (k - 20), 4.0))
+        out.append([on, lag, cut])
+    return out
+
+
+ELL = [(0.0, 0.0), (4.0, 0.0), (4.0, 4.0)]
+
+
+@pytest.mark.parametrize(("tau_s", "tau2_m"), [(0.0, 0.0), (0.5, 0.8)])
+def test_each_candidate_on_a_waypoint_path_is_its_own_scalar_path(tau_s: float, tau2_m: float) -> None:
+    scalars = [WaypointPath(ELL, 1.0, tau_s, tau2_m) for _ in range(3)]
+    batched = batch_reference(WaypointPath(ELL, 1.0, tau_s, tau2_m), 3, 0.1, 150)
+    assert isinstance(batched, BatchWaypointPath)
+    assert (batched.goal_x_m, batched.goal_y_m) == (4.0, 4.0)
+    states = sample_both(scalars, batched, 0.1, robot_walks(150))
+    assert states[-1][0][5] == 1.0  # the rover on the path got its point to the end
+    assert len({row[3] for row in states[60]}) == 3 or tau2_m == 0.0  # three speeds: three distances left
+    assert states[0][0][:5] == (0.0, 0.0, 0.0, 0.0 if tau_s > 0.0 else 1.0, 0.0)  # the start ramp at t = 0
+
+
+def test_a_waypoint_path_keeping_some_candidates_runs_them_on_as_before() -> None:
+    scalars = [WaypointPath(ELL, 1.0, 0.5, 0.8) for _ in range(3)]
+    batched = batch_reference(WaypointPath(ELL, 1.0, 0.5, 0.8), 3, 0.1, 80)
+    walks = robot_walks(80)
+    sample_both(scalars, batched, 0.1, walks[:30])
+    batched.take(np.array([2, 0]))
+    rest = [[row[2], row[0]] for row in walks[30:]]
+    for k, robots in enumerate(rest, start=30):
+        got = batched.sample(k, 0.1 * k, 0.1, arr([r[0] for r in robots]), arr([r[1] for r in robots]))
+        for i, (scalar, robot) in enumerate(zip([scalars[2], scalars[0]], robots, strict=True)):
+            want = scalar.sample(0.1 * k, Pose2D(robot[0], robot[1], 0.0))
+            assert (got.x_m[i], got.y_m[i], got.v_d[i]) == pytest.approx((want.pose.x_m, want.pose.y_m, want.v_d),
+                                                                        **EXACT)
+
+
+def test_a_waypoint_path_by_hand_snaps_and_finishes() -> None:
+    # 3 m east at 1 m/s, no ramps: the point moves 1 m a second; 1 cm from the end it snaps.
+    batched = BatchWaypointPath(WaypointPath([(0.0, 0.0), (3.0, 0.0)], 1.0, 0.0, 0.0), 2)
+    zero = np.zeros(2)
+    first = batched.sample(0, 0.0, 0.0, zero, zero)
+    assert first.v_d.tolist() == [1.0, 1.0] and first.x_m.tolist() == [0.0, 0.0] and not first.finished.any()
+    moved = batched.sample(1, 2.985, 2.985, zero, zero)
+    assert moved.x_m.tolist() == pytest.approx([2.985, 2.985], **EXACT) and not moved.finished.any()
+    # One rover reaches the end (within 1 cm): its point snaps there; the other's moves on 1 mm.
+    done = batched.sample(2, 2.986, 0.001, arr([2.995, 0.0]), zero)
+    assert done.finished.tolist() == [True, False] and done.x_m.tolist() == pytest.approx([3.0, 2.986], **EXACT)
+    # 5 mm on, the other's point is within 1 cm of the end: it snaps too.
+    done = batched.sample(3, 2.991, 0.005, arr([2.995, 0.0]), zero)
+    assert done.finished.tolist() == [True, True] and done.x_m.tolist() == [3.0, 3.0]
+
+
+@pytest.mark.parametrize("lead", [None, (20.0, 30.0)])
+def test_each_candidate_on_a_planned_path_is_its_own_scalar_path(lead: tuple[float, float] | None) -> None:
+    def make() -> PlannedWaypointPath:
+        if lead is None:
+            return PlannedWaypointPath(ELL, 1.0, 0.5, PLANNED_LIMITS)
+        return PlannedWaypointPath(ELL, 1.0, 0.5, PLANNED_LIMITS, free_lead_m=lead[0], max_lead_m=lead[1])
+    scalars = [make() for _ in range(3)]
+    batched = batch_reference(make(), 3, 0.1, 150)
+    assert isinstance(batched, BatchPlannedPath)
+    assert (batched.goal_x_m, batched.goal_y_m) == pytest.approx((4.0, 4.0), **EXACT)
+    states = sample_both(scalars, batched, 0.1, robot_walks(150))
+    assert any(row[0][4] != 0.0 for row in states)  # the corner turned the point (w_d = v_r kappa)
+    assert states[-1][0][5] == 1.0
+
+
+def test_the_planned_path_finds_each_rovers_closest_point_as_the_scalar_path() -> None:
+    # With no lead allowed the desired point is the rover's closest point on the smoothed path.
+    # The rovers drive along the path into its corner, then scatter about it, near and far: each
+    # one's closest point (on the corner's curve or the legs) is the scalar path's.
+    def make() -> PlannedWaypointPath:
+        return PlannedWaypointPath(ELL, 1.0, 0.0, PLANNED_LIMITS, free_lead_m=0.0, max_lead_m=0.0)
+
+    guide, scalar = make(), make()
+    corner = next(p for p in guide.pieces if p.kappa_radpm != 0.0)
+    n = 300
+    batched = BatchPlannedPath(make(), n)
+    k, s = 0, 0.0
+    while s < corner.s_start_m + 0.3 * corner.length_m:
+        pose, _ = guide.smooth_pose_at(s)
+        scalar.sample(0.1 * k, pose)
+        batched.sample(k, 0.1 * k, 0.0 if k == 0 else 0.1, np.full(n, pose.x_m), np.full(n, pose.y_m))
+        k, s = k + 1, s + 0.1
+    middle, _ = guide.smooth_pose_at(corner.s_start_m + 0.5 * corner.length_m)
+    rng = np.random.default_rng(7)
+    spread = np.repeat([0.02, 0.3, 3.0], n // 3)
+    px, py = middle.x_m + rng.normal(0.0, spread), middle.y_m + rng.normal(0.0, spread)
+    got = batched.sample(k, 0.1 * k, 0.1, px, py)
+    for i in range(n):
+        want = copy.deepcopy(scalar).sample(0.1 * k, Pose2D(float(px[i]), float(py[i]), 0.0))
+        assert (got.x_m[i], got.y_m[i], got.v_d[i]) == pytest.approx(
+            (want.pose.x_m, want.pose.y_m, want.v_d), **EXACT), (i, px[i], py[i])
+    assert np.count_nonzero(got.w_d != 0.0) > n // 10  # many rovers' closest points are on the curve
+
+
+def test_a_reference_without_a_batch_form_is_refused_by_name() -> None:
+    class Standing:
+        kind = "standing"
+
+        def sample(self, t_s: float, robot: Pose2D) -> None: ...
+
+    with pytest.raises(TypeError, match=r"^no batch form of the reference Standing$"):
+        batch_reference(Standing(), 1, 0.1, 10)  # type: ignore[arg-type]
+    line = Trajectory(Line(0.0, 0.0, 0.0, 1.0), TimeWarp(0.0, 0.0, 2.0))
+    assert isinstance(batch_reference(line, 2, 0.1, 20), BatchTrajectory)
+
+
+# --- the distance to the path ---------------------------------------------------------------------------
+
+
+def test_each_candidates_distance_to_the_path_is_the_scalar_trackers() -> None:
+    # A path that comes back past its start: the window keeps each rover on its own part.
+    path = Polyline([(0.0, 0.0), (6.0, 0.0), (6.0, 1.0), (0.0, 1.0), (0.0, 0.6), (3.0, 0.6)])
+    walks = [[(0.2 * k, 0.1) for k in range(30)],
+             [(5.5 + 0.05 * k, 0.3 + 0.03 * k) for k in range(30)],
+             [(6.0 - 0.2 * k, 0.9) for k in range(30)],
+             [(3.0, 0.5 - 0.01 * k) for k in range(30)]]
+    distance = BatchPathDistance(path, len(walks), window_m=2.0)
+    trackers = [PathTracker(path, window_m=2.0) for _ in walks]
+    for k in range(30):
+        got = distance.distance(arr([w[k][0] for w in walks]), arr([w[k][1] for w in walks]))
+        for i, (tracker, walk) in enumerate(zip(trackers, walks, strict=True)):
+            assert got[i] == pytest.approx(abs(tracker.project(*walk[k]).distance_m), **EXACT), (k, i)
+    # By hand at the last step: 0.1 off the first leg; (6.95, 1.17) is nearest the corner (6, 1).
+    assert got[0] == pytest.approx(0.1, **EXACT)
+    assert got[1] == pytest.approx(math.hypot(0.95, 0.17), **EXACT)
+
+
+def test_the_distance_of_the_candidates_kept_follows_their_own_closest_points() -> None:
+    path = Polyline([(0.0, 0.0), (4.0, 0.0), (4.0, 1.0), (0.0, 1.0)])
+    distance = BatchPathDistance(path, 3, window_m=1.0)
+    trackers = [PathTracker(path, window_m=1.0) for _ in range(3)]
+    starts = [(0.5, 0.2), (3.5, 0.8), (1.0, 0.6)]
+    got = distance.distance(arr([p[0] for p in starts]), arr([p[1] for p in starts]))
+    for i, p in enumerate(starts):
+        assert got[i] == pytest.approx(abs(trackers[i].project(*p).distance_m), **EXACT)
+    distance.take(np.array([2, 1]))
+    for k in range(10):
+        points = [(1.0 - 0.1 * k, 0.45), (3.5 - 0.1 * k, 0.6)]
+        got = distance.distance(arr([p[0] for p in points]), arr([p[1] for p in points]))
+        for i, (tracker, p) in enumerate(zip([trackers[2], trackers[1]], points, strict=True)):
+            assert got[i] == pytest.approx(abs(tracker.project(*p).distance_m), **EXACT)
