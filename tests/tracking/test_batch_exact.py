@@ -39,7 +39,7 @@ from service.tracking.geometry import PathTracker, Polyline
 from service.tracking.kinematics import integrate_arc, twist_from_wheel_speeds, wheel_speeds_from_twist
 from service.tracking.limits import RoverLimits, apply_limits
 from service.tracking.paths import Circle, Line, PlannedWaypointPath, TimeWarp, Trajectory, WaypointPath
-from service.tracking.speed_profile import ProfileLimits
+from service.tracking.speed_profile import ProfileLimits, braking_speed_mps
 from service.tracking.types import Pose2D, Twist2D, WheelSpeeds, wrap_angle_rad
 
 EXACT = {"rel": 1e-12, "abs": 1e-12}
@@ -402,6 +402,29 @@ def test_the_planned_path_finds_each_rovers_closest_point_as_the_scalar_path() -
         assert (got.x_m[i], got.y_m[i], got.v_d[i]) == pytest.approx(
             (want.pose.x_m, want.pose.y_m, want.v_d), **EXACT), (i, px[i], py[i])
     assert np.count_nonzero(got.w_d != 0.0) > n // 10  # many rovers' closest points are on the curve
+
+
+def test_the_planned_speed_at_one_point_is_the_scalar_one_up_to_the_edge_of_each_pieces_reach() -> None:
+    # The L's corner caps the speed below the straights' 1 m/s: its braking curve comes down from
+    # 1 m/s over the distance d where braking_speed_mps(d) = 1, its accelerating curve back up over
+    # (1 - cap^2) / (2 a). Just inside those distances the corner still lowers the speed (by ~4e-5
+    # m/s); the batch, asked about one point at a time, must find that as the scalar profile does.
+    reference = PlannedWaypointPath(ELL, 1.0, 0.5, PLANNED_LIMITS)
+    batched = BatchPlannedPath(reference, 1)
+    corner = reference.pieces[1]
+    cap = reference.caps_mps[1]
+    assert cap < 1.0 and reference.caps_mps[0] == reference.caps_mps[2] == 1.0
+    lo, hi = 0.0, 5.0  # bisect the braking distance from 1 m/s down to the cap
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if braking_speed_mps(mid, cap, 0.5, 0.1) < 1.0 else (lo, mid)
+    braking_m, accelerating_m = lo, (1.0 - cap * cap) / (2.0 * 0.5)
+    edges = [corner.s_start_m - braking_m * (1.0 - 1e-4), corner.s_end_m + accelerating_m * (1.0 - 1e-4)]
+    grid = [reference.smooth_length_m * i / 200 for i in range(201)]
+    for s in [*edges, *grid]:
+        want = reference.planned_speed(s)
+        assert batched.planned_speed(arr([s]))[0] == pytest.approx(want, **EXACT), s
+    assert all(reference.planned_speed(s) < 1.0 - 1e-5 for s in edges)
 
 
 def test_a_reference_without_a_batch_form_is_refused_by_name() -> None:

@@ -132,6 +132,10 @@ def test_the_lead_is_free_then_bounded_linearly() -> None:
     assert lead_factor(2.0, 1.0, 2.0) == 0.0
     assert lead_factor(3.0, 1.0, 2.0) == 0.0
     assert lead_factor(-1.0, 0.0, 1.0) == 1.0
+    # No room between the two (free = most, as a path allowing no lead has): up to it all, past it none.
+    assert lead_factor(0.0, 0.0, 0.0) == 1.0
+    assert lead_factor(0.5, 0.5, 0.5) == 1.0
+    assert lead_factor(0.5000001, 0.5, 0.5) == 0.0
 
 
 def test_corner_curvature_ramps_holds_and_ramps_down() -> None:
