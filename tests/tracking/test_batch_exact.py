@@ -427,6 +427,102 @@ def test_the_planned_speed_at_one_point_is_the_scalar_one_up_to_the_edge_of_each
     assert all(reference.planned_speed(s) < 1.0 - 1e-5 for s in edges)
 
 
+def test_a_command_within_every_limit_passes_through_bit_for_bit() -> None:
+    # 0.1 + (0.35000000000000003 - 0.1) is not 0.35000000000000003 in floats: a command that no
+    # limit acts on must come out as it went in, not rebuilt from the previous one.
+    v_c, w_c = arr([0.35000000000000003, 0.5]), arr([0.35000000000000003, -0.2])
+    generous = BatchLimits(arr([1.0, 1.0]), arr([1.0, 1.0]), arr([50.0, 50.0]), arr([10.0, 10.0]),
+                           arr([10.0, 10.0]), wheel_radius_m=0.1, track_width_m=0.5)
+    v, w = batch.apply_limits(v_c, w_c, arr([0.1, 0.45]), arr([0.1, -0.15]), 0.1, generous)
+    assert v.tolist() == v_c.tolist() and w.tolist() == w_c.tolist()
+    assert 0.1 + (0.35000000000000003 - 0.1) != 0.35000000000000003  # (what the test relies on)
+
+
+def test_a_turn_too_small_for_sin_x_over_x_uses_its_series_to_the_last_digits() -> None:
+    # 1 km in 1 s turning by 1.9e-6 rad, from 1 km west of the origin: the chord factor's
+    # 1 - h^2/6 (h = 0.95e-6) shows as 1.5e-10 m of x near the origin.
+    h = 0.95e-6
+    x, y, th = batch.integrate_arc(arr([-1000.0]), arr([0.0]), arr([0.0]), arr([1000.0]), arr([2.0 * h]), 1.0)
+    chord_m = 1000.0 * (1.0 - h * h / 6.0)
+    assert x[0] == pytest.approx(-1000.0 + chord_m * math.cos(h), rel=0.0, abs=1e-12)
+    assert y[0] == pytest.approx(chord_m * math.sin(h), rel=0.0, abs=1e-12)
+    assert th[0] == pytest.approx(2.0 * h, rel=0.0, abs=1e-15)  # (through the wrap: pi added and taken off)
+    want = integrate_arc(Pose2D(-1000.0, 0.0, 0.0), 1000.0, 2.0 * h, 1.0)
+    assert (x[0], y[0]) == pytest.approx((want.x_m, want.y_m), rel=0.0, abs=1e-12)
+
+
+SLANTED = [(1.0, 2.0), (4.0, 3.0), (2.0, 6.0), (-1.0, 5.5)]
+
+
+def test_each_candidate_on_a_slanted_path_off_the_origin_is_its_own_scalar_path() -> None:
+    scalars = [WaypointPath(SLANTED, 0.8, 0.3, 0.5) for _ in range(3)]
+    batched = batch_reference(WaypointPath(SLANTED, 0.8, 0.3, 0.5), 3, 0.1, 120)
+    walks = [[(1.0 + 0.05 * k, 2.3 + 0.02 * k), (0.5 + 0.03 * k, 1.5 + 0.04 * k), (4.5 - 0.02 * k, 3.5 + 0.03 * k)]
+             for k in range(120)]
+    sample_both(scalars, batched, 0.1, walks)
+
+
+def test_a_rover_exactly_at_a_corner_is_on_the_earlier_segment_as_in_the_scalar_path() -> None:
+    # The rover waits exactly on the corner (4, 0) of the L, as near the first leg's end as the
+    # second's start, while the point goes round it; then it backs off beside the first leg. Its
+    # closest point is searched from the first leg again, as the scalar path does it.
+    scalars = [WaypointPath(ELL, 1.0, 0.0, 0.8)]
+    batched = batch_reference(WaypointPath(ELL, 1.0, 0.0, 0.8), 1, 0.1, 80)
+    walk = [[(4.0, 0.0)] for _ in range(60)] + [[(3.0, 0.5)] for _ in range(5)]
+    states = sample_both(scalars, batched, 0.1, walk)
+    # By hand: beside the first leg at x = 3 the rover has 5 m to go: v_r = 1 - exp(-5 / 0.8).
+    assert states[-1][0][3] == pytest.approx(1.0 - math.exp(-5.0 / 0.8), **EXACT)
+
+
+def test_exactly_one_centimetre_left_is_not_snapped_in_the_batch_either() -> None:
+    # 0.02 - 0.01 is exactly 0.01: not less than the snap distance.
+    batched = BatchWaypointPath(WaypointPath([(0.0, 0.0), (0.02, 0.0)], 1.0, 0.0, 0.0), 2)
+    got = batched.sample(0, 0.0, 0.0, arr([0.01, 0.0101]), np.zeros(2))
+    assert got.finished.tolist() == [False, True] and got.x_m.tolist() == [0.0, 0.02]
+
+
+@pytest.mark.parametrize(("max_speed", "accel", "lag"), [(1.2, 0.8, 0.15), (1.2, math.inf, 0.15)])
+def test_the_planned_speed_at_one_point_is_the_scalar_one_for_other_limits(max_speed: float, accel: float,
+                                                                         lag: float) -> None:
+    # Other numbers than the 1 m/s and 0.5 m/s^2 above (where 1 * 1 = 1 / 1 and 2 a = 1), and a rover
+    # that accelerates at once but lags: its braking curve is the cap plus d / lag.
+    limits = ProfileLimits(max_speed_mps=max_speed, max_turn_rate_radps=5.0, max_wheel_rim_mps=1.5,
+                           track_width_m=0.4, max_accel_mps2=accel, max_ang_accel_radps2=2.0, actuator_lag_s=lag)
+    reference = PlannedWaypointPath([(0.0, 0.0), (5.0, 0.0), (5.0, 5.0), (10.0, 5.0)], 1.2, 0.5, limits)
+    batched = BatchPlannedPath(reference, 1)
+    caps = reference.caps_mps
+    assert min(caps) < max_speed
+    for s in [reference.smooth_length_m * i / 400 for i in range(401)]:
+        assert batched.planned_speed(arr([s]))[0] == pytest.approx(reference.planned_speed(s), **EXACT), s
+    assert any(reference.planned_speed(reference.smooth_length_m * i / 400) < max_speed - 1e-3 for i in range(20, 380))
+
+
+def test_the_closest_point_on_a_corner_at_the_origin_is_the_scalar_one() -> None:
+    # The corner's samples straddle the origin (coordinates of both signs about a block's centre).
+    points = [(-4.0, 0.0), (0.0, 0.0), (0.0, 4.0)]
+
+    def make() -> PlannedWaypointPath:
+        return PlannedWaypointPath(points, 1.0, 0.0, PLANNED_LIMITS, free_lead_m=0.0, max_lead_m=0.0)
+
+    guide, scalar = make(), make()
+    corner = next(p for p in guide.pieces if p.kappa_radpm != 0.0)
+    n = 300
+    batched = BatchPlannedPath(make(), n)
+    k, s = 0, 0.0
+    while s < corner.s_start_m + 0.3 * corner.length_m:
+        pose, _ = guide.smooth_pose_at(s)
+        scalar.sample(0.1 * k, pose)
+        batched.sample(k, 0.1 * k, 0.0 if k == 0 else 0.1, np.full(n, pose.x_m), np.full(n, pose.y_m))
+        k, s = k + 1, s + 0.1
+    rng = np.random.default_rng(11)
+    spread = np.repeat([0.01, 0.1, 1.0], n // 3)
+    px, py = rng.normal(0.0, spread), rng.normal(0.0, spread)
+    got = batched.sample(k, 0.1 * k, 0.1, px, py)
+    for i in range(n):
+        want = copy.deepcopy(scalar).sample(0.1 * k, Pose2D(float(px[i]), float(py[i]), 0.0))
+        assert (got.x_m[i], got.y_m[i]) == pytest.approx((want.pose.x_m, want.pose.y_m), **EXACT), i
+
+
 def test_a_reference_without_a_batch_form_is_refused_by_name() -> None:
     class Standing:
         kind = "standing"
