@@ -201,7 +201,7 @@ class WaypointReference(Model):
     tau2_m: NonNegativeFloat = Field(0.5, description="Stop ramp constant (m): v_r = v0 (1 - exp(-s/tau2)). "
                                      "Paper profile only (the planned one brakes by the rover's limits and lag).")
     profile: WaypointProfile = Field("planned", description=PROFILE_DOC)
-    corner_tolerance_m: PositiveFloat = Field(0.05, description=CORNER_TOLERANCE_DOC)
+    corner_tolerance_m: PositiveFloat = Field(0.04, description=CORNER_TOLERANCE_DOC)
 
     @model_validator(mode="after")
     def _one_source(self) -> WaypointReference:
@@ -231,9 +231,10 @@ def build_reference(config: TrajectoryReference | WaypointReference, base_dir: P
     return Trajectory(config.curve(base_dir), config.warp())
 
 
-#: The planned profile fits an arc at every corner (tens of milliseconds each): more points than this
-#: would hold start-up for longer than about 15 s, and are refused with this number named.
-PLANNED_PROFILE_MAX_POINTS = 500
+#: The planned profile fits a curve at every corner (about 2 ms each here; a control step then costs
+#: the same whatever the path's length): more points than this would hold start-up for longer than
+#: about 10-15 s, and are refused with this number named.
+PLANNED_PROFILE_MAX_POINTS = 5000
 
 
 def build_waypoint_path(points: list[tuple[float, float]], config: WaypointReference | MissionReference,
@@ -242,7 +243,7 @@ def build_waypoint_path(points: list[tuple[float, float]], config: WaypointRefer
     if config.profile == "paper":
         return WaypointPath(points, config.v0_mps, config.tau_s, config.tau2_m)
     if len(points) > PLANNED_PROFILE_MAX_POINTS:
-        raise ValueError(f"profile 'planned' plans every corner (about 30 ms a corner here): at most "
+        raise ValueError(f"profile 'planned' plans every corner (about 2 ms a corner here): at most "
                          f"{PLANNED_PROFILE_MAX_POINTS} points, got {len(points)}; thin the path or use "
                          "profile 'paper' (built in linear time)")
     rover = rover or RoverConfig()
@@ -333,6 +334,11 @@ class RoverConfig(Model):
         0.0, description="How long the rover's speed takes to follow a command (first-order time constant, s). "
         "The planned waypoint profile brakes this much earlier for corners and the stop; too small: the rover "
         "runs wide at corners and past the goal; too large: it slows early.")
+    min_turn_radius_m: NonNegativeFloat = Field(
+        0.0, description="The tightest turn the rover can make, m (a car's steering limit; 0: it turns on the spot, "
+        "as a differential drive does). Commands keep |w| <= |v| / radius, and the planned waypoint profile "
+        "rounds corners no tighter than 1.25 x it (farther from the corner than corner_tolerance_m if need be). "
+        "Too small: the rover cannot follow the corners it is given and runs wide.")
 
     def rover_limits(self) -> RoverLimits:
         lim = self.limits
@@ -340,7 +346,8 @@ class RoverConfig(Model):
             max_speed_mps=lim.max_speed_mps, max_turn_rate_radps=lim.max_turn_rate_radps,
             max_wheel_speed_radps=lim.max_wheel_speed_mps / self.wheel_radius_m,
             max_accel_mps2=lim.max_accel_mps2, max_ang_accel_radps2=lim.max_ang_accel_radps2,
-            wheel_radius_m=self.wheel_radius_m, track_width_m=self.track_width_m)
+            wheel_radius_m=self.wheel_radius_m, track_width_m=self.track_width_m,
+            min_turn_radius_m=self.min_turn_radius_m)
 
 
 class PlantConfig(Model):
@@ -602,7 +609,7 @@ class MissionReference(Model):
     tau2_m: NonNegativeFloat = Field(0.5, description="Stop ramp constant (m).")
     start_from_robot: bool = Field(True, description="Start the polyline at the rover's position.")
     profile: WaypointProfile = Field("planned", description=PROFILE_DOC)
-    corner_tolerance_m: PositiveFloat = Field(0.05, description=CORNER_TOLERANCE_DOC)
+    corner_tolerance_m: PositiveFloat = Field(0.04, description=CORNER_TOLERANCE_DOC)
 
 
 DaemonPathConfig = Annotated[TrajectoryReference | WaypointReference | MissionReference, Field(discriminator="kind")]

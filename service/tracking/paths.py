@@ -31,8 +31,9 @@ from service.tracking.geometry import Polyline
 from service.tracking.speed_profile import (
     CornerPiece,
     ProfileLimits,
-    corner_speed_mps,
+    influence_m,
     lead_factor,
+    piece_speed_cap_mps,
     planned_speed_mps,
     smoothed_pieces,
     smoothed_speed_mps,
@@ -512,12 +513,26 @@ class PlannedWaypointPath(WaypointPath):
             raise ValueError(f"a planned waypoint path needs a leg longer than 1e-06 m or a corner; got "
                              f"{len(self.points)} points over {self.length_m:.3g} m")
         self.smooth_length_m = self.pieces[-1].s_end_m
-        self.caps_mps = [corner_speed_mps(p.kappa_radpm, limits) for p in self.pieces]
+        self.caps_mps = [piece_speed_cap_mps(p, limits) for p in self.pieces]
+        # planned_speed looks only at the pieces that can lower the speed at s: those within the
+        # largest influence of any (a millimetre more, far above rounding), found by bisection.
+        self._piece_starts_m = [p.s_start_m for p in self.pieces]
+        self._piece_ends_m = [p.s_end_m for p in self.pieces]
+        self._reach_m = max(influence_m(cap, limits) for cap in self.caps_mps) + 1e-3
         # A rover that lags by T trails its desired point by about v0 T at cruise: that much is free.
         lag_lead_m = 0.2 + limits.max_speed_mps * limits.actuator_lag_s
         self.free_lead_m = free_lead_m if free_lead_m is not None else lag_lead_m
         self.max_lead_m = max_lead_m if max_lead_m is not None else self.free_lead_m + 0.4
+        #: How far ahead in time of the desired point ``kappa`` is taken for ``w_d``: the actuator's
+        #: lag, unless the pose given is already predicted over it (:meth:`use_predicted_pose`).
+        self.kappa_ahead_s = limits.actuator_lag_s
         self.reset()
+
+    def use_predicted_pose(self) -> None:
+        """The pose this reference is given is predicted over the actuator's lag
+        (:mod:`service.tracking.predictor`): ``w_d`` then takes ``kappa`` at the desired point
+        itself, or the turn would be led by the lag twice."""
+        self.kappa_ahead_s = 0.0
 
     def reset(self) -> None:
         super().reset()
@@ -557,7 +572,11 @@ class PlannedWaypointPath(WaypointPath):
         self.s_robot_m, self._robot_piece = max(best_s, self.s_robot_m), best_index
 
     def planned_speed(self, s_m: float) -> float:
-        return planned_speed_mps(s_m, self.pieces, self.caps_mps, self.smooth_length_m, self.limits)
+        """:func:`planned_speed_mps` at ``s_m``: over the pieces within reach of it, whose minimum is
+        that over all of them (the others' curves are above the top speed, the own piece's cap not)."""
+        lo = bisect.bisect_left(self._piece_ends_m, s_m - self._reach_m)
+        hi = bisect.bisect_right(self._piece_starts_m, s_m + self._reach_m)
+        return planned_speed_mps(s_m, self.pieces[lo:hi], self.caps_mps[lo:hi], self.smooth_length_m, self.limits)
 
     def remaining_from(self, robot: Pose2D) -> WaypointPath:
         rest = super().remaining_from(robot)
@@ -583,8 +602,9 @@ class PlannedWaypointPath(WaypointPath):
         target = (min(self.planned_speed(ahead_m), self.planned_speed(self.s_d_m)) * start_ramp(t_s, self.tau_s)
                   * lead_factor(lead, self.free_lead_m, self.max_lead_m))
         self._v_r = smoothed_speed_mps(self._v_r, target, dt_s, smoothing_s)
-        # w_d = v_r kappa, kappa taken the actuator's lag ahead: the rover turns when the posture does.
-        _, self._kappa = self.smooth_pose_at(min(self.s_d_m + self._v_r * self.limits.actuator_lag_s, length))
+        # w_d = v_r kappa, kappa taken the actuator's lag ahead (unless the pose is predicted over it):
+        # the rover turns when the posture does.
+        _, self._kappa = self.smooth_pose_at(min(self.s_d_m + self._v_r * self.kappa_ahead_s, length))
         pose, _ = self.smooth_pose_at(self.s_d_m)
         finished = self.s_d_m >= length
         return DesiredState(pose, self._v_r, self._v_r * self._kappa, finished, length - self.s_d_m)
