@@ -191,11 +191,11 @@ LIMIT_CASES = [
     (0.5, -3.0, 0.5, -3.0, INF, 2.0, 100.0, INF, INF),  # the turn rate, the other way
     (1.0, 2.0, 1.0, 2.0, INF, INF, 10.0, INF, INF),  # the faster wheel: (1 + 0.25 * 2) / 0.1 = 15 rad/s
     (2.0, 0.5, 2.0, 0.5, 1.0, 0.2, 100.0, INF, INF),  # speed and turn rate: the turn rate's factor is smaller
-    (1.0, 0.0, 0.0, 0.0, INF, INF, INF, 2.0, INF),  # the acceleration
-    (-1.0, 0.0, 0.0, 0.0, INF, INF, INF, 2.0, INF),  # the deceleration
-    (0.0, 1.0, 0.0, 0.0, INF, INF, INF, INF, 5.0),  # the angular acceleration
-    (1.0, 1.0, 0.0, 0.0, INF, INF, INF, 5.0, 2.0),  # both accelerations: the angular one's fraction is smaller
-    (1.0, 1.0, 0.0, 0.0, INF, INF, INF, 2.0, 5.0),  # both: the linear one's fraction is smaller
+    (2.0, 0.0, 0.0, 0.0, INF, INF, INF, 2.0, INF),  # the acceleration
+    (-2.0, 0.0, 0.0, 0.0, INF, INF, INF, 2.0, INF),  # the deceleration
+    (0.0, 2.0, 0.0, 0.0, INF, INF, INF, INF, 5.0),  # the angular acceleration
+    (2.0, 2.0, 0.0, 0.0, INF, INF, INF, 5.0, 2.0),  # both accelerations: the angular one's fraction is smaller
+    (2.0, 2.0, 0.0, 0.0, INF, INF, INF, 2.0, 5.0),  # both: the linear one's fraction is smaller
     (0.5, 0.2, 0.5, 0.2, 0.5, 0.2, 7.0, 0.1, 0.1),  # every limit exactly at its bound: none acts
 ]
 
