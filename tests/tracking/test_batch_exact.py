@@ -39,6 +39,7 @@ from service.tracking.geometry import PathTracker, Polyline
 from service.tracking.kinematics import integrate_arc, twist_from_wheel_speeds, wheel_speeds_from_twist
 from service.tracking.limits import RoverLimits, apply_limits
 from service.tracking.paths import Circle, Line, PlannedWaypointPath, TimeWarp, Trajectory, WaypointPath
+from service.tracking.predictor import PredictorParams, lagged_twist, predict_pose
 from service.tracking.speed_profile import ProfileLimits, braking_speed_mps
 from service.tracking.types import Pose2D, Twist2D, WheelSpeeds, wrap_angle_rad
 
@@ -521,6 +522,63 @@ def test_the_closest_point_on_a_corner_at_the_origin_is_the_scalar_one() -> None
     for i in range(n):
         want = copy.deepcopy(scalar).sample(0.1 * k, Pose2D(float(px[i]), float(py[i]), 0.0))
         assert (got.x_m[i], got.y_m[i]) == pytest.approx((want.pose.x_m, want.pose.y_m), **EXACT), i
+
+
+def test_each_candidate_keeps_to_the_turning_radius_as_the_scalar_limiter_does() -> None:
+    # A car's steering: |w| <= |v| / radius, then the other limits. 0.5 m/s at 2 rad/s with a
+    # 0.5 m radius: w down to 1 rad/s, signs kept; at rest it cannot turn at all.
+    cases = [(0.5, 2.0), (0.5, -2.0), (-0.5, 2.0), (0.5, 0.5), (0.0, 1.0), (2.0, 3.0), (1.0, 2.0)]
+    v_c, w_c = arr([c[0] for c in cases]), arr([c[1] for c in cases])
+    n = len(cases)
+    limits = BatchLimits(np.full(n, 1.5), np.full(n, 2.5), np.full(n, 40.0), np.full(n, INF), np.full(n, INF),
+                         wheel_radius_m=0.1, track_width_m=0.5, min_turn_radius_m=0.5)
+    v, w = batch.apply_limits(v_c, w_c, v_c, w_c, 0.1, limits)
+    scalar_limits = RoverLimits(1.5, 2.5, 40.0, wheel_radius_m=0.1, track_width_m=0.5, min_turn_radius_m=0.5)
+    for i, (vc, wc) in enumerate(cases):
+        want = apply_limits(vc, wc, Twist2D(vc, wc), 0.1, scalar_limits).twist
+        assert (v[i], w[i]) == pytest.approx((want.v_mps, want.w_radps), **EXACT), i
+    assert (v[:5].tolist(), w[:5].tolist()) == ([0.5, 0.5, -0.5, 0.5, 0.0], [1.0, -1.0, 1.0, 0.5, 0.0])
+    # Without a radius (0) nothing of that acts: 0.5 m/s at 2 rad/s stays.
+    free = BatchLimits(np.full(1, 1.5), np.full(1, 2.5), np.full(1, 40.0), np.full(1, INF), np.full(1, INF),
+                       wheel_radius_m=0.1, track_width_m=0.5)
+    assert batch.apply_limits(arr([0.5]), arr([2.0]), arr([0.5]), arr([2.0]), 0.1, free)[1].tolist() == [2.0]
+    kept = limits.take(np.array([0]))
+    assert kept.min_turn_radius_m == 0.5
+
+
+def test_each_candidates_predicted_pose_is_the_scalar_predictors() -> None:
+    # The model's twist follows the commands sent through the lag; the pose is carried over the lag
+    # with the last command held (service.tracking.predictor, as the scalar tracker composes it).
+    lag_s = 0.2
+    predictor = batch.BatchPredictor(lag_s, 3)
+    p = PredictorParams.of(lag_s)
+    model = [(0.0, 0.0)] * 3
+    poses = [(0.0, 0.0, 0.0), (1.0, -1.0, 3.0), (-2.0, 0.5, -3.1)]
+    commands = [[(0.5, 0.2), (1.0, -0.5), (0.3, 2.0)], [(0.6, 0.1), (0.9, -0.4), (0.2, 2.5)],
+                [(0.0, 0.0), (1.2, 0.0), (-0.3, -1.0)]]
+    for step, (u, dt) in enumerate(zip(commands, [0.0, 0.05, 0.1], strict=True)):
+        x, y, th = predictor.predict(arr([q[0] for q in poses]), arr([q[1] for q in poses]),
+                                     arr([q[2] for q in poses]), arr([c[0] for c in u]), arr([c[1] for c in u]), dt)
+        for i in range(3):
+            model[i] = lagged_twist(model[i][0], model[i][1], u[i][0], u[i][1], math.exp(-dt / lag_s))
+            want = predict_pose(*poses[i], model[i][0], model[i][1], u[i][0], u[i][1], p, math.cos, math.sin)
+            assert (x[i], y[i], th[i]) == pytest.approx((want[0], want[1], wrap_angle_rad(want[2])), **EXACT), \
+                (step, i)
+    # By hand, the first step from rest with the model at rest: a command of 0 stays where it is.
+    still = batch.BatchPredictor(lag_s, 1)
+    got = still.predict(arr([1.0]), arr([2.0]), arr([0.5]), arr([0.0]), arr([0.0]), 0.0)
+    assert [g.tolist() for g in got] == [[1.0], [2.0], [0.5]]
+    predictor.take(np.array([2]))
+    x, _, _ = predictor.predict(arr([0.0]), arr([0.0]), arr([0.0]), arr([0.0]), arr([0.0]), 0.1)
+    m = lagged_twist(model[2][0], model[2][1], 0.0, 0.0, math.exp(-0.1 / lag_s))
+    assert x[0] == pytest.approx(predict_pose(0.0, 0.0, 0.0, m[0], m[1], 0.0, 0.0, p, math.cos, math.sin)[0],
+                                 **EXACT)
+
+
+def test_the_planned_path_keeps_its_point_at_exactly_one_centimetre_left_in_the_batch_too() -> None:
+    batched = BatchPlannedPath(PlannedWaypointPath([(0.0, 0.0), (0.02, 0.0)], 1.0, 0.0, PLANNED_LIMITS), 2)
+    got = batched.sample(0, 0.0, 0.0, arr([0.01, 0.0101]), np.zeros(2))
+    assert got.finished.tolist() == [False, True] and got.x_m.tolist() == [0.01, 0.02]
 
 
 def test_a_reference_without_a_batch_form_is_refused_by_name() -> None:
