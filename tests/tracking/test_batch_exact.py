@@ -482,7 +482,7 @@ def test_exactly_one_centimetre_left_is_not_snapped_in_the_batch_either() -> Non
     assert got.finished.tolist() == [False, True] and got.x_m.tolist() == [0.0, 0.02]
 
 
-@pytest.mark.parametrize(("max_speed", "accel", "lag"), [(1.2, 0.8, 0.15), (1.2, math.inf, 0.15)])
+@pytest.mark.parametrize(("max_speed", "accel", "lag"), [(1.2, 0.8, 0.15), (1.2, math.inf, 0.15), (1.2, math.inf, 1.0)])
 def test_the_planned_speed_at_one_point_is_the_scalar_one_for_other_limits(max_speed: float, accel: float,
                                                                          lag: float) -> None:
     # Other numbers than the 1 m/s and 0.5 m/s^2 above (where 1 * 1 = 1 / 1 and 2 a = 1), and a rover
@@ -579,6 +579,43 @@ def test_the_planned_path_keeps_its_point_at_exactly_one_centimetre_left_in_the_
     batched = BatchPlannedPath(PlannedWaypointPath([(0.0, 0.0), (0.02, 0.0)], 1.0, 0.0, PLANNED_LIMITS), 2)
     got = batched.sample(0, 0.0, 0.0, arr([0.01, 0.0101]), np.zeros(2))
     assert got.finished.tolist() == [False, True] and got.x_m.tolist() == [0.01, 0.02]
+
+
+def test_each_candidate_on_a_slanted_planned_path_is_its_own_scalar_path() -> None:
+    def make() -> PlannedWaypointPath:
+        return PlannedWaypointPath(SLANTED, 0.8, 0.3, PLANNED_LIMITS)
+    walks = [[(1.0 + 0.05 * k, 2.3 + 0.02 * k), (0.5 + 0.03 * k, 1.5 + 0.04 * k), (4.5 - 0.02 * k, 3.5 + 0.03 * k)]
+             for k in range(120)]
+    sample_both([make() for _ in range(3)], batch_reference(make(), 3, 0.1, 120), 0.1, walks)
+
+
+def test_a_rover_at_the_joint_of_two_planned_pieces_is_on_the_earlier_as_in_the_scalar_path() -> None:
+    # Two collinear legs make two straights joined at (1, 0), then the path turns back along y = 1.
+    points = [(0.0, 0.0), (1.0, 0.0), (2.0, 0.0), (2.0, 1.0), (0.0, 1.0)]
+
+    def make() -> PlannedWaypointPath:
+        return PlannedWaypointPath(points, 1.0, 0.0, PLANNED_LIMITS, free_lead_m=20.0, max_lead_m=30.0)
+    walk = [[(0.0, 0.0)] for _ in range(40)] + [[(1.0, 0.0)] for _ in range(3)] + [[(0.5, 0.4)] for _ in range(3)]
+    sample_both([make()], batch_reference(make(), 1, 0.1, 50), 0.1, walk)
+
+
+def test_a_planned_path_without_speed_smoothing_takes_its_target_at_once() -> None:
+    limits = ProfileLimits(max_speed_mps=1.0, max_turn_rate_radps=5.0, max_wheel_rim_mps=1.2, track_width_m=0.4,
+                           max_accel_mps2=0.5, max_ang_accel_radps2=2.0, actuator_lag_s=0.1, speed_smoothing_s=0.0)
+    scalars = [PlannedWaypointPath(ELL, 1.0, 0.5, limits) for _ in range(3)]
+    sample_both(scalars, batch_reference(PlannedWaypointPath(ELL, 1.0, 0.5, limits), 3, 0.1, 60), 0.1,
+                robot_walks(60))
+
+
+def test_the_distance_window_defaults_to_the_scalar_trackers_3_m() -> None:
+    # A path that comes back 3.5 m of arc after a short first segment: the rover's closest point
+    # jumps to the way back, then it is 1 cm off the first segment, which a 3 m window leaves out.
+    path = Polyline([(0.0, 0.0), (0.3, 0.0), (1.7, 0.0), (1.7, 0.2), (0.0, 0.2)])
+    distance, tracker = BatchPathDistance(path, 1), PathTracker(path)
+    for point in ((0.1, 0.18), (0.1, 0.01)):
+        got = distance.distance(arr([point[0]]), arr([point[1]]))
+        assert got[0] == pytest.approx(abs(tracker.project(*point).distance_m), **EXACT)
+    assert got[0] == pytest.approx(0.19, **EXACT)  # to the way back, not the 1 cm to the first segment
 
 
 def test_a_reference_without_a_batch_form_is_refused_by_name() -> None:
