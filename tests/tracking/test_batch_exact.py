@@ -482,7 +482,8 @@ def test_exactly_one_centimetre_left_is_not_snapped_in_the_batch_either() -> Non
     assert got.finished.tolist() == [False, True] and got.x_m.tolist() == [0.0, 0.02]
 
 
-@pytest.mark.parametrize(("max_speed", "accel", "lag"), [(1.2, 0.8, 0.15), (1.2, math.inf, 0.15), (1.2, math.inf, 1.0)])
+@pytest.mark.parametrize(("max_speed", "accel", "lag"),
+                         [(1.2, 0.8, 0.15), (1.2, 0.3, 0.15), (1.2, math.inf, 0.15), (1.2, math.inf, 1.0)])
 def test_the_planned_speed_at_one_point_is_the_scalar_one_for_other_limits(max_speed: float, accel: float,
                                                                          lag: float) -> None:
     # Other numbers than the 1 m/s and 0.5 m/s^2 above (where 1 * 1 = 1 / 1 and 2 a = 1), and a rover
@@ -595,8 +596,12 @@ def test_a_rover_at_the_joint_of_two_planned_pieces_is_on_the_earlier_as_in_the_
 
     def make() -> PlannedWaypointPath:
         return PlannedWaypointPath(points, 1.0, 0.0, PLANNED_LIMITS, free_lead_m=20.0, max_lead_m=30.0)
-    walk = [[(0.0, 0.0)] for _ in range(40)] + [[(1.0, 0.0)] for _ in range(3)] + [[(0.5, 0.4)] for _ in range(3)]
-    sample_both([make()], batch_reference(make(), 1, 0.1, 50), 0.1, walk)
+    # The rover waits at the start while its point runs on to the end (the whole path searched).
+    walk = [[(0.0, 0.0)] for _ in range(150)] + [[(1.0, 0.0)] for _ in range(3)] + [[(0.5, 0.4)] for _ in range(3)]
+    scalar, batched = make(), BatchPlannedPath(make(), 1)
+    sample_both([scalar], batched, 0.1, walk)
+    # The point is at the end by then; the rover's closest point (public on both) stays at the joint.
+    assert batched.s_robot_m.tolist() == [scalar.s_robot_m] == [1.0]
 
 
 def test_a_planned_path_without_speed_smoothing_takes_its_target_at_once() -> None:
