@@ -12,6 +12,7 @@ The lock-step runner that drives this against a batched plant is :mod:`sim.batch
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal, Protocol
 
@@ -21,7 +22,7 @@ import numpy.typing as npt
 from service.tracking.geometry import Polyline
 from service.tracking.paths import PlannedWaypointPath, Reference, Trajectory, WaypointPath
 from service.tracking.predictor import PredictorParams, lagged_twist, predict_pose
-from service.tracking.speed_profile import CornerPiece, Piece
+from service.tracking.speed_profile import CornerPiece
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -32,11 +33,19 @@ _TWO_PI = 2.0 * math.pi
 _SMALL_DTHETA_RAD = 1e-6  # as service.tracking.kinematics
 #: Samples per block in the search for the closest point of a corner's curve.
 _BLOCK = 16
+#: The longest interval of arc length over which the planned speed's pieces are sorted out.
+_SPEED_INTERVAL_M = 0.1
+_EMPTY: Array = np.empty(0)
 
 
 def wrap_angle_rad(angle_rad: Array) -> Array:
-    """:func:`service.tracking.types.wrap_angle_rad` over an array: into [-pi, pi)."""
-    return np.mod(angle_rad + math.pi, _TWO_PI) - math.pi
+    """:func:`service.tracking.types.wrap_angle_rad` over an array: into [-pi, pi). (The modulo,
+    slow, only where it changes anything: ``x % 2 pi`` is ``x`` for ``0 <= x < 2 pi``.)"""
+    shifted = angle_rad + math.pi
+    outside = ~((shifted >= 0.0) & (shifted < _TWO_PI))
+    if outside.any():
+        shifted[outside] = np.mod(shifted[outside], _TWO_PI)
+    return np.asarray(shifted - math.pi, dtype=np.float64)
 
 
 # --- (3), (11), (12)-(16), (27)-(30) ------------------------------------------------------------
@@ -230,8 +239,9 @@ class BatchDesired:
 
 
 class BatchReference(Protocol):
-    goal_x_m: float
-    goal_y_m: float
+    #: The goal: one for every candidate, or one each.
+    goal_x_m: float | Array
+    goal_y_m: float | Array
 
     def sample(self, k: int, t_s: float, dt_s: float, x_m: Array, y_m: Array) -> BatchDesired:
         """The desired state of step ``k`` (time ``t_s``, ``dt_s`` since the last) for every candidate."""
@@ -256,7 +266,8 @@ class BatchTrajectory:
         self._table = np.array(rows)
         self._n = n
         goal = reference.goal
-        self.goal_x_m, self.goal_y_m = goal.x_m, goal.y_m
+        self.goal_x_m: float | Array = goal.x_m
+        self.goal_y_m: float | Array = goal.y_m
 
     def take(self, rows: IntArray) -> None:
         self._n = int(rows.size)
@@ -291,38 +302,48 @@ class BatchWaypointPath:
         self.v0_mps, self.tau_s, self.tau2_m = reference.v0_mps, reference.tau_s, reference.tau2_m
         self.end_snap_m = reference.END_SNAP_M
         goal = reference.goal
-        self.goal_x_m, self.goal_y_m = goal.x_m, goal.y_m
+        self.goal_x_m: float | Array = goal.x_m
+        self.goal_y_m: float | Array = goal.y_m
         self.s_d_m = np.zeros(n)
         self.s_robot_m = np.zeros(n)
         self._robot_segment = np.zeros(n, dtype=np.int64)
+        self._d_segment = np.zeros(n, dtype=np.int64)  # the desired point's, walked on from step to step
         self._v_r = np.zeros(n)
 
     def take(self, rows: IntArray) -> None:
         self.s_d_m, self.s_robot_m = self.s_d_m[rows], self.s_robot_m[rows]
         self._robot_segment, self._v_r = self._robot_segment[rows], self._v_r[rows]
+        self._d_segment = self._d_segment[rows]
 
-    def _segment_of(self, s_m: Array) -> IntArray:
+    def _segment_of(self, s_m: Array, hint: IntArray | None = None) -> IntArray:
+        if hint is not None:
+            return _settle(self._start, s_m, hint, 0, self._len.size - 1)
         return np.maximum(np.searchsorted(self._start, s_m, side="right") - 1, 0)
 
     def _project_robot(self, x: Array, y: Array) -> None:
+        """Each robot's closest point, from its last segment on to its desired point's, in order
+        (the first closest wins): a few segments per candidate wherever each one is."""
+        first = self._robot_segment
+        self._d_segment = self._segment_of(self.s_d_m, self._d_segment)
+        last = np.maximum(self._d_segment, first)
         best_sq = np.full(x.shape, np.inf)
-        best_s, best_index = self.s_robot_m.copy(), self._robot_segment.copy()
-        last = np.maximum(self._segment_of(self.s_d_m), self._robot_segment)
-        for index in range(int(self._robot_segment.min()), int(last.max()) + 1):
+        best_s, best_index = self.s_robot_m.copy(), first.copy()
+        top = self._len.size - 1
+        for step in range(int((last - first).max()) + 1):
+            index = np.minimum(first + step, top)
             ax, ay, ux, uy = self._ax[index], self._ay[index], self._ux[index], self._uy[index]
-            length = self._len[index]
-            along = np.clip((x - ax) * ux + (y - ay) * uy, 0.0, length)
+            along = np.clip((x - ax) * ux + (y - ay) * uy, 0.0, self._len[index])
             dx, dy = x - ax - along * ux, y - ay - along * uy
             distance_sq = dx * dx + dy * dy
-            better = (distance_sq < best_sq) & (index >= self._robot_segment) & (index <= last)
+            better = (distance_sq < best_sq) & (first + step <= last)
             best_sq = np.where(better, distance_sq, best_sq)
             best_s = np.where(better, self._start[index] + along, best_s)
             best_index = np.where(better, index, best_index)
         self.s_robot_m, self._robot_segment = best_s, best_index
 
-    def pose_at(self, s_m: Array) -> tuple[Array, Array, Array]:
+    def pose_at(self, s_m: Array, hint: IntArray | None = None) -> tuple[Array, Array, Array]:
         s_m = np.minimum(np.maximum(s_m, 0.0), self.length_m)
-        index = self._segment_of(s_m)
+        index = self._segment_of(s_m, hint)
         along = np.minimum(s_m - self._start[index], self._len[index])
         return (self._ax[index] + along * self._ux[index], self._ay[index] + along * self._uy[index],
                 self._heading[index])
@@ -336,122 +357,200 @@ class BatchWaypointPath:
         stop = (1.0 - np.exp(-np.maximum(length - self.s_robot_m, 0.0) / self.tau2_m) if self.tau2_m > 0.0
                 else np.ones_like(x_m))
         self._v_r = self.v0_mps * _start_ramp(t_s, self.tau_s) * stop
-        x, y, th = self.pose_at(self.s_d_m)
+        x, y, th = self.pose_at(self.s_d_m, self._d_segment)
         return BatchDesired(x, y, th, self._v_r, np.zeros_like(x_m), self.s_d_m >= length)
 
 
 class BatchPlannedPath:
     """The planned waypoint path (:class:`service.tracking.paths.PlannedWaypointPath`, the speed
     profile of :mod:`service.tracking.speed_profile`): its smoothed pieces and planned speed shared,
-    the desired point, its speed and the robot's closest point per candidate."""
+    the desired point, its speed and the robot's closest point per candidate.
 
-    def __init__(self, reference: PlannedWaypointPath, n: int) -> None:
-        pieces = reference.pieces
+    Every piece lives in flat tables (a corner's samples one after another, a straight's start and
+    direction), so each step is a few gathers over the candidates wherever each one is on the path,
+    never a loop over the pieces between the first and the last candidate."""
+
+    def __init__(self, reference: PlannedWaypointPath | Sequence[PlannedWaypointPath], n: int,
+                 which: IntArray | None = None) -> None:
+        """One reference for every candidate; or several (one rover: the same limits, lag and
+        ramps), candidate ``i`` on ``reference[which[i]]``."""
+        references = [reference] if isinstance(reference, PlannedWaypointPath) else list(reference)
+        first = references[0]
+        for other in references[1:]:
+            if (other.limits.max_accel_mps2, other.limits.actuator_lag_s, other.limits.speed_smoothing_s,
+                    other.tau_s, other.free_lead_m, other.max_lead_m, other.kappa_ahead_s) != (
+                    first.limits.max_accel_mps2, first.limits.actuator_lag_s, first.limits.speed_smoothing_s,
+                    first.tau_s, first.free_lead_m, first.max_lead_m, first.kappa_ahead_s):
+                raise ValueError("batch planned path: the references of one batch need the same acceleration, "
+                                 "lag, speed smoothing, start ramp, lead and curvature lead")
+        pieces = [p for r in references for p in r.pieces]
         self._pieces = pieces
+        counts = [len(r.pieces) for r in references]
+        self._ref_base = np.array([sum(counts[:i]) for i in range(len(counts))], dtype=np.int64)
+        self._ref_top = self._ref_base + np.array(counts, dtype=np.int64) - 1
+        self._ref_length = np.array([r.smooth_length_m for r in references])
+        #: Each reference's arc length is shifted apart from the others' for the searches.
+        self._ref_shift = np.concatenate([[0.0], np.cumsum(self._ref_length + 1.0)[:-1]])
+        self._multi = len(references) > 1
         self._s_start = np.array([p.s_start_m for p in pieces])
         self._s_end = np.array([p.s_end_m for p in pieces])
-        self._caps = np.array(reference.caps_mps)
-        self._is_corner = [isinstance(p, CornerPiece) for p in pieces]
-        # Every piece's samples in one table (a straight: its two ends), for the posture lookup.
+        self._caps = np.array([c for r in references for c in r.caps_mps])
+        self._s_start_shifted = self._s_start + np.repeat(self._ref_shift, counts)
+        self._is_corner = np.array([isinstance(p, CornerPiece) for p in pieces])
         self._corner_xy: list[tuple[Array, Array] | None] = []
+        # The samples of every piece in one table (a straight: two placeholders, never read for it),
+        # and each straight's start and direction (a corner: zeros, never read for it).
+        samples: list[tuple[float, float, float, float]] = []
+        offset, count, ds, length, straight = [], [], [], [], []
         for p in pieces:
+            offset.append(len(samples))
+            length.append(p.length_m)
             if isinstance(p, CornerPiece):
                 self._corner_xy.append((np.array(p.xs), np.array(p.ys)))
+                samples += zip(p.xs, p.ys, p.thetas, p.kappas, strict=True)
+                count.append(len(p.xs))
+                ds.append(p.ds_m)
+                straight.append((0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
             else:
                 if p.kappa_radpm != 0.0:
                     raise ValueError("batch planned path: a straight piece with a curvature")
                 self._corner_xy.append(None)
-        self.limits = reference.limits
-        self.kappa_ahead_s = reference.kappa_ahead_s
-        self.length_m = reference.smooth_length_m
-        self._reach_lo, self._reach_hi = self._reach()
+                samples += [(p.x_m, p.y_m, p.heading_rad, 0.0)] * 2
+                count.append(2)
+                ds.append(1.0)
+                straight.append((p.x_m, p.y_m, math.cos(p.heading_rad), math.sin(p.heading_rad), p.heading_rad,
+                                 p.kappa_radpm))
+        self._xs, self._ys, self._thetas, self._kappas = (np.ascontiguousarray(c) for c in np.array(samples).T)
+        self._x0, self._y0, self._cos0, self._sin0, self._heading0, self._kappa0 = (
+            np.ascontiguousarray(c) for c in np.array(straight).T)
+        self._offset, self._count = np.array(offset, dtype=np.int64), np.array(count, dtype=np.int64)
+        self._ds, self._length = np.array(ds), np.array(length)
+        self.limits = first.limits
+        self.kappa_ahead_s = first.kappa_ahead_s
+        self.length_m = first.smooth_length_m
         self._block_cache: dict[int, tuple[Array, Array, Array]] = {}
-        self.tau_s = reference.tau_s
-        self.free_lead_m, self.max_lead_m = reference.free_lead_m, reference.max_lead_m
-        self.end_snap_m = reference.END_SNAP_M
-        goal = reference.goal
-        self.goal_x_m, self.goal_y_m = goal.x_m, goal.y_m
+        self._blocks_table()
+        tables = [self._speed_table(r.smooth_length_m, int(base), int(top))
+                  for r, base, top in zip(references, self._ref_base, self._ref_top, strict=True)]
+        # One table for all: each reference's intervals, then a placeholder row for the gap to the next.
+        width = max(t[1].shape[1] for t in tables)
+        rows: list[IntArray] = []
+        for _, table in tables:
+            rows += [np.pad(table, ((0, 0), (0, width - table.shape[1])), mode="edge"),
+                     table[:1, :1].repeat(width, 1)]
+        self._speed_pieces = np.concatenate(rows)
+        self._speed_bounds = np.concatenate([t[0] for t in tables])
+        self._speed_bounds_shifted = self._speed_bounds + np.repeat(self._ref_shift, [t[0].size for t in tables])
+        sizes = [t[0].size for t in tables]
+        self._ref_interval_lo = np.array([sum(sizes[:i]) for i in range(len(tables))], dtype=np.int64)
+        self._ref_interval_hi = self._ref_interval_lo + np.array(sizes, dtype=np.int64) - 2
+        self.tau_s = first.tau_s
+        self.free_lead_m, self.max_lead_m = first.free_lead_m, first.max_lead_m
+        self.end_snap_m = first.END_SNAP_M
+        goals = [r.goal for r in references]
+        which = np.zeros(n, dtype=np.int64) if which is None else np.asarray(which, dtype=np.int64)
+        self._which = which
+        self.goal_x_m: float | Array = np.array([g.x_m for g in goals])[which] if self._multi else goals[0].x_m
+        self.goal_y_m: float | Array = np.array([g.y_m for g in goals])[which] if self._multi else goals[0].y_m
+        self._rows_of_reference()
         self.s_d_m = np.zeros(n)
         self.s_robot_m = np.zeros(n)
-        self._robot_piece = np.zeros(n, dtype=np.int64)
+        self._robot_piece = self._base.copy()
         self._v_r = np.zeros(n)
+        # The desired point's piece and speed interval, walked on from step to step.
+        self._d_piece = self._base.copy()
+        self._d_interval = np.broadcast_to(self._interval_lo, (n,)).copy()
+
+    def _rows_of_reference(self) -> None:
+        """Each row's reference's figures (scalars for one reference)."""
+        if not self._multi:
+            self._base = np.zeros(self._which.size, dtype=np.int64)
+            self._top: int | IntArray = len(self._pieces) - 1
+            self._shift: float | Array = 0.0
+            self._len_row: float | Array = self.length_m
+            self._interval_lo: int | IntArray = 0
+            self._interval_hi: int | IntArray = self._speed_bounds.size - 2
+            return
+        w = self._which
+        self._base, self._top = self._ref_base[w], self._ref_top[w]
+        self._shift, self._len_row = self._ref_shift[w], self._ref_length[w]
+        self._interval_lo, self._interval_hi = self._ref_interval_lo[w], self._ref_interval_hi[w]
 
     def take(self, rows: IntArray) -> None:
         self.s_d_m, self.s_robot_m = self.s_d_m[rows], self.s_robot_m[rows]
         self._robot_piece, self._v_r = self._robot_piece[rows], self._v_r[rows]
+        self._d_piece, self._d_interval = self._d_piece[rows], self._d_interval[rows]
+        self._which = self._which[rows]
+        if self._multi:
+            self.goal_x_m, self.goal_y_m = np.asarray(self.goal_x_m)[rows], np.asarray(self.goal_y_m)[rows]
+        self._rows_of_reference()
 
-    def _piece_of(self, s_m: Array) -> IntArray:
-        return np.clip(np.searchsorted(self._s_start, s_m, side="right") - 1, 0, len(self._pieces) - 1)
+    def _piece_of(self, s_m: Array, hint: IntArray | None = None) -> IntArray:
+        if hint is not None:
+            return _settle(self._s_start, s_m, hint, self._base, self._top)
+        if not self._multi:
+            return np.clip(np.searchsorted(self._s_start, s_m, side="right") - 1, 0, len(self._pieces) - 1)
+        return _search_rows(self._s_start, self._s_start_shifted, s_m, self._shift, self._base, self._top)
 
-    def _pose_kappa_at(self, s_m: Array) -> tuple[Array, Array, Array, Array]:
-        """``(x, y, theta, kappa)`` on the smoothed path at ``s_m`` (clamped)."""
-        s_m = np.minimum(np.maximum(s_m, 0.0), self.length_m)
-        index = self._piece_of(s_m)
-        x, y, th, kappa = (np.empty_like(s_m) for _ in range(4))
-        for i in np.unique(index):
-            where = index == i
-            piece = self._pieces[int(i)]
-            along = s_m[where] - piece.s_start_m
-            if isinstance(piece, CornerPiece):
-                position = np.minimum(np.maximum(along, 0.0), piece.length_m) / piece.ds_m
-                j = np.minimum(position.astype(np.int64), len(piece.xs) - 2)
-                f = position - j
-                xs, ys = self._corner_xy[int(i)]  # type: ignore[misc]
-                ts, ks = np.array(piece.thetas), np.array(piece.kappas)
-                x[where] = xs[j] + f * (xs[j + 1] - xs[j])
-                y[where] = ys[j] + f * (ys[j + 1] - ys[j])
-                th[where] = ts[j] + f * (ts[j + 1] - ts[j])
-                kappa[where] = ks[j] + f * (ks[j + 1] - ks[j])
-            else:
-                assert isinstance(piece, Piece)
-                x[where] = piece.x_m + along * math.cos(piece.heading_rad)
-                y[where] = piece.y_m + along * math.sin(piece.heading_rad)
-                th[where] = piece.heading_rad
-                kappa[where] = piece.kappa_radpm
+    def _corner_point(self, index: IntArray, along: Array) -> tuple[IntArray, Array]:
+        """Where ``along`` falls among each row's corner samples: the flat index of the sample
+        before it and the fraction to the next, as :meth:`CornerPiece._index`."""
+        position = np.minimum(np.maximum(along, 0.0), self._length[index]) / self._ds[index]
+        j = np.minimum(position.astype(np.int64), self._count[index] - 2)
+        return self._offset[index] + j, position - j
+
+    def _pose_kappa_at(self, s_m: Array, want_pose: bool = True, want_kappa: bool = True,
+                       hint: IntArray | None = None) -> tuple[Array, Array, Array, Array]:
+        """``(x, y, theta, kappa)`` on the smoothed path at ``s_m`` (clamped); what is not wanted
+        is left empty. ``hint``: a piece near each row's (found faster from there)."""
+        s_m = np.minimum(np.maximum(s_m, 0.0), self._len_row)
+        index = self._piece_of(s_m, hint)
+        along = s_m - self._s_start[index]
+        g, f = self._corner_point(index, along)
+        corner = self._is_corner[index]
+        x = y = th = kappa = _EMPTY
+        if want_pose:
+            xs, ys, ts = self._xs, self._ys, self._thetas
+            x = np.where(corner, xs[g] + f * (xs[g + 1] - xs[g]), self._x0[index] + along * self._cos0[index])
+            y = np.where(corner, ys[g] + f * (ys[g + 1] - ys[g]), self._y0[index] + along * self._sin0[index])
+            th = np.where(corner, ts[g] + f * (ts[g + 1] - ts[g]), self._heading0[index])
+        if want_kappa:
+            ks = self._kappas
+            kappa = np.where(corner, ks[g] + f * (ks[g + 1] - ks[g]), self._kappa0[index])
         return x, y, th, kappa
 
     def _project_robot(self, x: Array, y: Array) -> None:
-        last = np.maximum(self._piece_of(self.s_d_m), self._robot_piece)
+        """Each robot's closest point, searched from its last piece on to its desired point's, in
+        order (the first closest wins), as the scalar path does."""
+        first = self._robot_piece
+        last = np.maximum(self._piece_of(self.s_d_m, self._d_piece), first)
         best_sq = np.full(x.shape, np.inf)
-        best_s, best_index = self.s_robot_m.copy(), self._robot_piece.copy()
-        for index in range(int(self._robot_piece.min()), int(last.max()) + 1):
-            in_range = (index >= self._robot_piece) & (index <= last)
-            if not in_range.any():
-                continue
-            piece = self._pieces[index]
-            rows = np.flatnonzero(in_range)
-            px, py = x[rows], y[rows]
-            if isinstance(piece, CornerPiece):
-                xs, ys = self._corner_xy[index]  # type: ignore[misc]
-                along = self._closest_sample(index, px, py) * piece.ds_m
-                position = np.minimum(np.maximum(along, 0.0), piece.length_m) / piece.ds_m
-                j = np.minimum(position.astype(np.int64), len(piece.xs) - 2)
-                f = position - j
-                cx, cy = xs[j] + f * (xs[j + 1] - xs[j]), ys[j] + f * (ys[j + 1] - ys[j])
-            else:
-                c, s = math.cos(piece.heading_rad), math.sin(piece.heading_rad)
-                along = np.minimum(np.maximum((px - piece.x_m) * c + (py - piece.y_m) * s, 0.0), piece.length_m)
-                cx, cy = piece.x_m + along * c, piece.y_m + along * s
-            distance_sq = (px - cx) ** 2 + (py - cy) ** 2
-            better = distance_sq < best_sq[rows]
-            chosen = rows[better]
-            best_sq[chosen] = distance_sq[better]
-            best_s[chosen] = piece.s_start_m + along[better]
-            best_index[chosen] = index
+        best_s, best_index = self.s_robot_m.copy(), first.copy()
+        for step in range(int((last - first).max()) + 1):
+            index = np.minimum(first + step, self._top)
+            valid = first + step <= last
+            corner = valid & self._is_corner[index]
+            straight = valid & ~self._is_corner[index]
+            for rows, is_corner in ((np.flatnonzero(straight), False), (np.flatnonzero(corner), True)):
+                if rows.size == 0:
+                    continue
+                i, px, py = index[rows], x[rows], y[rows]
+                if is_corner:
+                    along = (self._closest_samples(i, px, py) - self._offset[i]) * self._ds[i]
+                    g, f = self._corner_point(i, along)
+                    cx = self._xs[g] + f * (self._xs[g + 1] - self._xs[g])
+                    cy = self._ys[g] + f * (self._ys[g + 1] - self._ys[g])
+                else:
+                    c, s, x0, y0 = self._cos0[i], self._sin0[i], self._x0[i], self._y0[i]
+                    along = np.minimum(np.maximum((px - x0) * c + (py - y0) * s, 0.0), self._length[i])
+                    cx, cy = x0 + along * c, y0 + along * s
+                distance_sq = (px - cx) ** 2 + (py - cy) ** 2
+                better = distance_sq < best_sq[rows]
+                chosen = rows[better]
+                best_sq[chosen] = distance_sq[better]
+                best_s[chosen] = self._s_start[i[better]] + along[better]
+                best_index[chosen] = i[better]
         self.s_robot_m, self._robot_piece = np.maximum(best_s, self.s_robot_m), best_index
-
-    def _reach(self) -> tuple[Array, Array]:
-        """Where each piece can lower the planned speed: from ``lo`` to ``hi`` of arc length. Beyond,
-        its braking or accelerating curve is above the fastest cap, which no speed exceeds (each
-        point is inside a piece, or at the end where the speed is 0), so skipping it is exact."""
-        a, lag = self.limits.max_accel_mps2, self.limits.actuator_lag_s
-        top = float(self._caps.max())
-        if math.isinf(a) or not math.isfinite(top):
-            return np.full(self._caps.shape, -math.inf), np.full(self._caps.shape, math.inf)
-        excess = (top * top - self._caps * self._caps) / (2.0 * a)
-        braking = (top - self._caps) * lag + excess
-        margin = 1e-6 + 1e-6 * self.length_m
-        return self._s_start - braking * 1.001 - margin, self._s_end + excess * 1.001 + margin
 
     def _blocks(self, index: int) -> tuple[Array, Array, Array]:
         """A corner's samples in blocks of ``_BLOCK``: each block's centre and radius."""
@@ -468,48 +567,132 @@ class BatchPlannedPath:
             self._block_cache[index] = cached
         return cached
 
-    def _closest_sample(self, index: int, px: Array, py: Array) -> IntArray:
-        """The index of each point's closest sample of a corner: the first smallest squared
-        distance, as :meth:`CornerPiece.closest_along_m`'s loop finds it. Searched in the three
-        blocks about the nearest block centre; a point for which any other block could hold a
-        sample as close (by its centre's distance less its radius) is searched in full."""
-        xs, ys = self._corner_xy[index]  # type: ignore[misc]
-        cx, cy, r = self._blocks(index)
-        to_centre = np.hypot(cx[None, :] - px[:, None], cy[None, :] - py[:, None])
-        nearest = np.argmin(to_centre, axis=1)
+    def _blocks_table(self) -> None:
+        """Every corner's blocks in one table, a row per piece (padded far away: never nearest,
+        never in doubt)."""
+        corners = [i for i, c in enumerate(self._is_corner) if c]
+        width = max((self._blocks(i)[0].size for i in corners), default=1)
+        n_pieces = len(self._pieces)
+        self._block_cx = np.full((n_pieces, width), np.inf)
+        self._block_cy = np.full((n_pieces, width), np.inf)
+        self._block_r = np.zeros((n_pieces, width))
+        for i in corners:
+            cx, cy, r = self._blocks(i)
+            self._block_cx[i, :cx.size], self._block_cy[i, :cy.size], self._block_r[i, :r.size] = cx, cy, r
+        self._block_ids = np.arange(width)
+        self._window = np.arange(3 * _BLOCK)
+
+    def _closest_samples(self, index: IntArray, px: Array, py: Array) -> IntArray:
+        """The flat index of each point's closest sample of its own corner ``index``: the first
+        smallest squared distance, as :meth:`CornerPiece.closest_along_m`'s loop finds it. Searched
+        in the three blocks about the nearest block centre; a point for which any other block could
+        hold a sample as close (by its centre's distance less its radius) is searched in full."""
+        xs, ys = self._xs, self._ys
+        centre_dx, centre_dy = self._block_cx[index] - px[:, None], self._block_cy[index] - py[:, None]
+        to_centre_sq = centre_dx * centre_dx + centre_dy * centre_dy
+        nearest = np.argmin(to_centre_sq, axis=1)
         first_block = np.maximum(nearest - 1, 0)
-        window = np.minimum(first_block[:, None] * _BLOCK + np.arange(3 * _BLOCK), xs.size - 1)
+        offset = self._offset[index]
+        window = (np.minimum(first_block[:, None] * _BLOCK + self._window, (self._count[index] - 1)[:, None])
+                  + offset[:, None])
         d_sq = (xs[window] - px[:, None]) ** 2 + (ys[window] - py[:, None]) ** 2
         pick = np.argmin(d_sq, axis=1)
         rows = np.arange(px.size)
         best, best_sq = window[rows, pick], d_sq[rows, pick]
-        blocks = np.arange(cx.size)
+        blocks = self._block_ids
         in_window = (blocks >= first_block[:, None]) & (blocks <= first_block[:, None] + 2)
-        bound = np.where(in_window, np.inf, to_centre - r)
-        unsure = np.flatnonzero(np.min(bound, axis=1) <= np.sqrt(best_sq) * (1.0 + 1e-9) + 1e-12)
-        if unsure.size:
-            full = (xs[None, :] - px[unsure, None]) ** 2 + (ys[None, :] - py[unsure, None]) ** 2
-            best[unsure] = np.argmin(full, axis=1)
+        # A block could hold a sample as close when its centre is within that distance plus its radius.
+        reach = np.sqrt(best_sq)[:, None] * (1.0 + 1e-9) + 1e-12 + self._block_r[index]
+        unsure = np.flatnonzero(np.any(~in_window & (to_centre_sq <= reach * reach), axis=1))
+        for i in np.unique(index[unsure]):
+            rows_i = unsure[index[unsure] == i]
+            cxs, cys = self._corner_xy[int(i)]  # type: ignore[misc]
+            full = (cxs[None, :] - px[rows_i, None]) ** 2 + (cys[None, :] - py[rows_i, None]) ** 2
+            best[rows_i] = np.argmin(full, axis=1) + self._offset[i]
         return np.asarray(best, dtype=np.int64)
 
-    def planned_speed(self, s_m: Array) -> Array:
-        """:func:`service.tracking.speed_profile.planned_speed_mps` per candidate (the pieces that
-        cannot lower it left out: see :meth:`_reach`)."""
+    def _closest_sample(self, index: int, px: Array, py: Array) -> IntArray:
+        """The index of each point's closest sample of the corner ``index`` (see :meth:`_closest_samples`)."""
+        pieces = np.full(px.shape, index, dtype=np.int64)
+        return np.asarray(self._closest_samples(pieces, px, py) - self._offset[index], dtype=np.int64)
+
+    def _speed_table(self, length_m: float, base: int, top: int) -> tuple[Array, IntArray]:
+        """Which pieces can set the planned speed, per short interval of arc length: a piece's
+        braking, cap or accelerating curve is monotonic between the pieces' ends, so its least
+        and greatest over an interval are at the interval's ends; a piece whose least is above
+        another's greatest (or the stop's) never sets the speed there and is left out. The
+        minimum over the rest is the minimum over all: exact."""
         a, lag = self.limits.max_accel_mps2, self.limits.actuator_lag_s
-        speed = _braking_speed(self.length_m - s_m, 0.0, a, lag)
-        lo, hi = self._reach_lo, self._reach_hi
-        near = np.flatnonzero((hi >= float(s_m.min())) & (lo <= float(s_m.max())))
-        for j in near:
-            s_start, s_end, cap = self._s_start[j], self._s_end[j], self._caps[j]
-            behind = s_end <= s_m
-            inside = ~behind & (s_start <= s_m)
-            limit = np.where(behind, _accelerating_speed(s_m - s_end, cap, a),
-                             np.where(inside, cap, _braking_speed(s_start - s_m, cap, a, lag)))
-            speed = np.minimum(speed, limit)
+        s_start, s_end, caps = self._s_start[base:top + 1], self._s_end[base:top + 1], self._caps[base:top + 1]
+        ends = np.concatenate([s_start, s_end, [0.0, length_m],
+                               np.linspace(0.0, length_m, int(length_m / _SPEED_INTERVAL_M) + 2)])
+        bounds = np.unique(np.clip(ends, 0.0, length_m))
+        if bounds.size < 2:
+            bounds = np.array([0.0, length_m])
+        lo_s, hi_s = bounds[:-1], bounds[1:]
+        mid = 0.5 * (lo_s + hi_s)
+
+        def limit(s: Array, case_s: Array) -> Array:  # (intervals, pieces), each piece's curve by its case
+            s, case_s = s[:, None], case_s[:, None]
+            behind = s_end <= case_s
+            inside = ~behind & (s_start <= case_s)
+            return np.where(behind, _accelerating_speed(s - s_end, caps, a),
+                            np.where(inside, caps, _braking_speed(s_start - s, caps, a, lag)))
+
+        at_lo, at_hi = limit(lo_s, mid), limit(hi_s, mid)
+        least, greatest = np.minimum(at_lo, at_hi), np.maximum(at_lo, at_hi)
+        stop = np.maximum(_braking_speed(length_m - lo_s, 0.0, a, lag), _braking_speed(length_m - hi_s, 0.0, a, lag))
+        ceiling = np.minimum(stop, greatest.min(axis=1))
+        with np.errstate(invalid="ignore"):
+            keep = ~(least > ceiling[:, None] * (1.0 + 1e-9) + 1e-9)
+        keep[:, 0] |= ~keep.any(axis=1)  # (any piece may stand in: it is one of the minimum's terms)
+        width = int(keep.sum(axis=1).max())
+        table = np.empty((keep.shape[0], width), dtype=np.int64)
+        for row, kept in enumerate(keep):
+            ids = np.flatnonzero(kept)
+            table[row, :ids.size], table[row, ids.size:] = ids + base, ids[0] + base
+        return bounds, table
+
+    def planned_speed(self, s_m: Array) -> Array:
+        """:func:`service.tracking.speed_profile.planned_speed_mps` per candidate (only the pieces
+        that can set it about each ``s_m``: see :meth:`_speed_table`). With several references,
+        ``s_m`` has a value per candidate."""
+        return self._planned_speed(s_m, self._shift, self._len_row, self._base, self._top, self._interval_lo,
+                                   self._interval_hi)
+
+    def _planned_speed(self, s_m: Array, shift: float | Array, length: float | Array, base: int | IntArray,
+                       top: int | IntArray, lo: int | IntArray, hi: int | IntArray,
+                       hint: IntArray | None = None) -> Array:
+        a, lag = self.limits.max_accel_mps2, self.limits.actuator_lag_s
+        speed = _braking_speed(length - s_m, 0.0, a, lag)
+        if hint is not None:
+            interval = _settle(self._speed_bounds, s_m, hint, lo, hi)
+        elif self._multi:
+            interval = _search_rows(self._speed_bounds, self._speed_bounds_shifted, s_m, shift, lo, hi)
+        else:
+            interval = np.clip(np.searchsorted(self._speed_bounds, s_m, side="right") - 1, lo, hi)
+        candidates = self._speed_pieces[interval]
+        for column in range(candidates.shape[1]):
+            speed = np.minimum(speed, self._piece_limit(candidates[:, column], s_m, a, lag))
+        on_path = (s_m >= 0.0) & (s_m <= length)
+        if not on_path.all():  # off the path (never while tracking): every piece of its reference
+            off = np.flatnonzero(~on_path)
+            base_off, top_off = np.broadcast_to(base, s_m.shape)[off], np.broadcast_to(top, s_m.shape)[off]
+            for j in range(len(self._pieces)):
+                mine = (j >= base_off) & (j <= top_off)
+                limit = self._piece_limit(np.full(off.size, j), s_m[off], a, lag)
+                speed[off] = np.where(mine, np.minimum(speed[off], limit), speed[off])
         return np.maximum(speed, 0.0)
 
+    def _piece_limit(self, j: IntArray, s_m: Array, a: float, lag: float) -> Array:
+        s_start, s_end, cap = self._s_start[j], self._s_end[j], self._caps[j]
+        behind = s_end <= s_m
+        inside = ~behind & (s_start <= s_m)
+        return np.where(behind, _accelerating_speed(s_m - s_end, cap, a),
+                        np.where(inside, cap, _braking_speed(s_start - s_m, cap, a, lag)))
+
     def sample(self, k: int, t_s: float, dt_s: float, x_m: Array, y_m: Array) -> BatchDesired:
-        length = self.length_m
+        length = self._len_row
         self.s_d_m = np.minimum(length, self.s_d_m + self._v_r * dt_s)
         self._project_robot(x_m, y_m)
         self.s_d_m = np.minimum(np.minimum(np.maximum(self.s_d_m, self.s_robot_m), self.s_robot_m + self.max_lead_m),
@@ -521,15 +704,60 @@ class BatchPlannedPath:
         ahead_m = np.minimum(self.s_d_m + self._v_r * smoothing_s, length)
         free, most = self.free_lead_m, self.max_lead_m
         lead_factor = np.where(lead <= free, 1.0, np.where(lead >= most, 0.0, (most - lead) / (most - free)))
-        target = (np.minimum(self.planned_speed(ahead_m), self.planned_speed(self.s_d_m))
-                  * _start_ramp(t_s, self.tau_s) * lead_factor)
+        figures = (self._shift, length, self._base, self._top, self._interval_lo, self._interval_hi)
+        self._d_interval = _settle(self._speed_bounds, self.s_d_m, self._d_interval, self._interval_lo,
+                                   self._interval_hi)
+        planned = np.minimum(self._planned_speed(ahead_m, *figures, hint=self._d_interval),
+                             self._planned_speed(self.s_d_m, *figures, hint=self._d_interval))
+        target = planned * _start_ramp(t_s, self.tau_s) * lead_factor
         if smoothing_s <= 0.0:
             self._v_r = target
         else:
             self._v_r = self._v_r + (target - self._v_r) * (1.0 - math.exp(-dt_s / smoothing_s))
-        _, _, _, kappa = self._pose_kappa_at(np.minimum(self.s_d_m + self._v_r * self.kappa_ahead_s, length))
-        x, y, th, _ = self._pose_kappa_at(self.s_d_m)
+        self._d_piece = self._piece_of(np.minimum(np.maximum(self.s_d_m, 0.0), length), self._d_piece)
+        _, _, _, kappa = self._pose_kappa_at(np.minimum(self.s_d_m + self._v_r * self.kappa_ahead_s, length),
+                                             want_pose=False, hint=self._d_piece)
+        x, y, th, _ = self._pose_kappa_at(self.s_d_m, want_kappa=False, hint=self._d_piece)
         return BatchDesired(x, y, th, self._v_r, self._v_r * kappa, self.s_d_m >= length)
+
+
+def _settle(starts: Array, s_m: Array, index: IntArray, lo: int | IntArray, hi: int | IntArray) -> IntArray:
+    """Per row, the last index ``i`` in ``lo..hi`` with ``starts[i] <= s`` (``lo`` if none): what
+    ``np.searchsorted(starts, s, side="right") - 1`` gives within each row's own run of ``starts``,
+    walked to from ``index`` (the row's answer of the step before: a step or two away; far cheaper
+    than a search of unsorted values)."""
+    index = np.minimum(np.maximum(index, lo), hi)
+    while True:
+        back = (index > lo) & (starts[index] > s_m)
+        if not back.any():
+            break
+        index = index - back
+    while True:
+        on = (index < hi) & (starts[np.minimum(index + 1, hi)] <= s_m)
+        if not on.any():
+            break
+        index = index + on
+    return np.asarray(index, dtype=np.int64)
+
+
+def _search_rows(starts: Array, shifted_starts: Array, s_m: Array, shift: float | Array, lo: int | IntArray,
+                 hi: int | IntArray) -> IntArray:
+    """Per row, the last index ``i`` in ``lo..hi`` with ``starts[i] <= s`` (``lo`` if none): what
+    ``np.searchsorted(starts, s, side="right") - 1`` gives within each row's own run of ``starts``.
+    Searched among the shifted values (each reference's run of arc length apart from the others');
+    the comparisons on the unshifted ones then settle a row that the shift's rounding put one off."""
+    index = np.minimum(np.maximum(np.searchsorted(shifted_starts, s_m + shift, side="right") - 1, lo), hi)
+    while True:
+        back = (index > lo) & (starts[index] > s_m)
+        if not back.any():
+            break
+        index = index - back
+    while True:
+        on = (index < hi) & (starts[np.minimum(index + 1, hi)] <= s_m)
+        if not on.any():
+            break
+        index = index + on
+    return np.asarray(index, dtype=np.int64)
 
 
 class BatchPredictor:
@@ -561,7 +789,7 @@ def _braking_speed(distance_m: Array, v_end_mps: float | Array, accel_mps2: floa
     return -aT + np.sqrt(aT * aT + 2.0 * accel_mps2 * (d + v_end_mps * lag_s) + v_end_mps * v_end_mps)
 
 
-def _accelerating_speed(distance_m: Array, v_start_mps: float, accel_mps2: float) -> Array:
+def _accelerating_speed(distance_m: Array, v_start_mps: float | Array, accel_mps2: float) -> Array:
     if math.isinf(accel_mps2):
         return np.full_like(distance_m, math.inf)
     return np.sqrt(v_start_mps * v_start_mps + 2.0 * accel_mps2 * np.maximum(distance_m, 0.0))
@@ -583,46 +811,114 @@ def batch_reference(reference: Reference, n: int, dt_s: float, n_steps: int) -> 
 
 class BatchPathDistance:
     """Each candidate's distance to a polyline, searched within ``window_m`` of arc length about
-    its last closest point (after a first global search), as :class:`PathTracker` does."""
+    its last closest point (after a first global search), as :class:`PathTracker` does. Several
+    polylines: candidate ``i`` measured against ``path[which[i]]``."""
 
-    def __init__(self, path: Polyline, n: int, window_m: float = 3.0) -> None:
-        self._ax = np.array([p[0] for p in path.points[:-1]])
-        self._ay = np.array([p[1] for p in path.points[:-1]])
-        self._ux = np.cos(np.array(path.headings_rad))
-        self._uy = np.sin(np.array(path.headings_rad))
-        self._len = np.array(path.lengths_m)
-        self._start = np.array(path.starts_m)
+    def __init__(self, path: Polyline | Sequence[Polyline], n: int, window_m: float = 3.0,
+                 which: IntArray | None = None) -> None:
+        paths = [path] if isinstance(path, Polyline) else list(path)
+        self._ax = np.array([p[0] for q in paths for p in q.points[:-1]])
+        self._ay = np.array([p[1] for q in paths for p in q.points[:-1]])
+        headings = np.array([h for q in paths for h in q.headings_rad])
+        self._ux, self._uy = np.cos(headings), np.sin(headings)
+        self._len = np.array([length for q in paths for length in q.lengths_m])
+        self._start = np.array([start for q in paths for start in q.starts_m])
+        counts = [len(q.lengths_m) for q in paths]
+        self._ref_base = np.array([sum(counts[:i]) for i in range(len(paths))], dtype=np.int64)
+        self._ref_top = self._ref_base + np.array(counts, dtype=np.int64) - 1
+        self._ref_shift = np.concatenate([[0.0], np.cumsum(np.array([q.length_m for q in paths]) + 1.0)[:-1]])
+        self._start_shifted = self._start + np.repeat(self._ref_shift, counts)
+        self._multi = len(paths) > 1
+        self._which = np.zeros(n, dtype=np.int64) if which is None else np.asarray(which, dtype=np.int64)
         self.window_m = window_m
         self.s_m = np.zeros(n)
         self._first = True
+        # Set by the first search (see distance()).
+        self._anchor: IntArray = np.zeros(n, dtype=np.int64)
+        self._span: IntArray = np.zeros((n, 2), dtype=np.int64)
+        self._margin_m, self._moved_m, self._x, self._y = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
 
     def take(self, rows: IntArray) -> None:
         self.s_m = self.s_m[rows]
+        self._which = self._which[rows]
+        if not self._first:
+            self._anchor, self._margin_m, self._moved_m = self._anchor[rows], self._margin_m[rows], self._moved_m[rows]
+            self._span, self._x, self._y = self._span[rows], self._x[rows], self._y[rows]
 
     def _segment_of(self, s_m: Array) -> IntArray:
-        return np.clip(np.searchsorted(self._start, s_m, side="right") - 1, 0, self._len.size - 1)
+        if not self._multi:
+            return np.clip(np.searchsorted(self._start, s_m, side="right") - 1, 0, self._len.size - 1)
+        w = self._which
+        return _search_rows(self._start, self._start_shifted, s_m, self._ref_shift[w], self._ref_base[w],
+                            self._ref_top[w])
+
+    def _distances_sq(self, x: Array, y: Array, index: IntArray) -> tuple[Array, Array]:
+        """The squared distance of each row's point to the segments ``index`` (N, K), and where
+        along each the closest point is."""
+        ax, ay, ux, uy = self._ax[index], self._ay[index], self._ux[index], self._uy[index]
+        rel_x, rel_y = x[:, None] - ax, y[:, None] - ay
+        along = np.minimum(np.maximum(rel_x * ux + rel_y * uy, 0.0), self._len[index])
+        dx, dy = rel_x - along * ux, rel_y - along * uy
+        return dx * dx + dy * dy, along
 
     def distance(self, x: Array, y: Array) -> Array:
-        """The unsigned distance of each ``(x, y)`` to the path; moves each closest point on."""
+        """The unsigned distance of each ``(x, y)`` to the path; moves each closest point on.
+
+        Exact, and mostly cheap: after a search of a row's whole window, the row is anchored at
+        the closest segment, with the margin by which every segment of the window but the anchor
+        and its two neighbours is farther. A point that moves by ``d`` changes each distance by at
+        most ``d``: until the row has moved by half that margin in all (and while its window keeps
+        the same segments), its closest segment is among those three, and only they are measured."""
         if self._first:
-            first = np.zeros(x.shape, dtype=np.int64)
-            last = np.full(x.shape, self._len.size - 1, dtype=np.int64)
+            first, last = self._ref_base[self._which], self._ref_top[self._which]
+            full = np.ones(x.shape, dtype=bool)
             self._first = False
+            self._anchor, self._margin_m = first.copy(), np.zeros(x.shape)
+            self._moved_m, self._span = np.zeros(x.shape), np.stack([first, last], axis=1)
         else:
-            first, last = self._segment_of(self.s_m - self.window_m), self._segment_of(self.s_m + self.window_m)
-        lo, hi = int(first.min()), int(last.max()) + 1
-        # All segments of the span at once, (N, S): the first smallest wins, as in the scalar loop.
-        ax, ay, ux, uy = self._ax[lo:hi], self._ay[lo:hi], self._ux[lo:hi], self._uy[lo:hi]
-        rel_x, rel_y = x[:, None] - ax, y[:, None] - ay
-        along = np.minimum(np.maximum(rel_x * ux + rel_y * uy, 0.0), self._len[lo:hi])
-        dx, dy = rel_x - along * ux, rel_y - along * uy
-        distance_sq = dx * dx + dy * dy
-        index = np.arange(lo, hi)
-        outside = (index < first[:, None]) | (index > last[:, None])
-        distance_sq[outside] = np.inf
-        best = np.argmin(distance_sq, axis=1)
+            base, top = self._ref_base[self._which], self._ref_top[self._which]
+            first = _settle(self._start, self.s_m - self.window_m, self._span[:, 0], base, top)
+            last = _settle(self._start, self.s_m + self.window_m, self._span[:, 1], base, top)
+            self._moved_m += np.hypot(x - self._x, y - self._y)
+            full = ~(2.0 * self._moved_m + 1e-12 < self._margin_m)
+            full |= (first != self._span[:, 0]) | (last != self._span[:, 1])
+            self._span = np.stack([first, last], axis=1)
+        self._x, self._y = x.copy(), y.copy()
         rows = np.arange(x.size)
-        best_sq = distance_sq[rows, best]
-        best_s = self._start[lo + best] + along[rows, best]
+        best_sq: Array = np.empty(x.shape)
+        best_s: Array = np.empty(x.shape)
+        # The anchored rows: the anchor and its neighbours within the window, in order (the first smallest wins).
+        near = np.flatnonzero(~full)
+        if near.size:
+            index = self._anchor[near, None] + np.arange(-1, 2)
+            outside = (index < first[near, None]) | (index > last[near, None])
+            index = np.minimum(np.maximum(index, 0), self._len.size - 1)
+            distance_sq, along = self._distances_sq(x[near], y[near], index)
+            distance_sq[outside] = np.inf
+            best = np.argmin(distance_sq, axis=1)
+            r = rows[:near.size]
+            best_sq[near] = distance_sq[r, best]
+            best_s[near] = self._start[index[r, best]] + along[r, best]
+        # The others: each row's whole span of segments, (N, K), then anchored anew.
+        again = np.flatnonzero(full)
+        if again.size:
+            f, l_ = first[again], last[again]
+            width = int((l_ - f).max()) + 1
+            index = f[:, None] + np.arange(width)
+            outside = index > l_[:, None]
+            index = np.minimum(index, self._len.size - 1)
+            distance_sq, along = self._distances_sq(x[again], y[again], index)
+            distance_sq[outside] = np.inf
+            best = np.argmin(distance_sq, axis=1)
+            r = rows[:again.size]
+            best_sq[again] = distance_sq[r, best]
+            best_s[again] = self._start[index[r, best]] + along[r, best]
+            anchor = index[r, best]
+            self._anchor[again] = anchor
+            neighbour = np.abs(index - anchor[:, None]) <= 1
+            others = np.where(neighbour | outside, np.inf, distance_sq).min(axis=1)
+            with np.errstate(invalid="ignore"):
+                self._margin_m[again] = np.sqrt(others) - np.sqrt(best_sq[again])
+            self._moved_m[again] = 0.0
         self.s_m = best_s
         return np.asarray(np.sqrt(best_sq), dtype=np.float64)
