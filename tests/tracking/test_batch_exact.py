@@ -623,6 +623,51 @@ def test_the_distance_window_defaults_to_the_scalar_trackers_3_m() -> None:
     assert got[0] == pytest.approx(0.19, **EXACT)  # to the way back, not the 1 cm to the first segment
 
 
+def test_candidates_on_different_planned_paths_of_one_batch_are_each_their_own_scalar_path() -> None:
+    # One rover on two paths (the same limits and ramps): candidate i on path which[i].
+    def ell() -> PlannedWaypointPath:
+        return PlannedWaypointPath(ELL, 1.0, 0.5, PLANNED_LIMITS)
+
+    def slanted() -> PlannedWaypointPath:
+        return PlannedWaypointPath(SLANTED, 1.0, 0.5, PLANNED_LIMITS)
+    which = np.array([1, 0, 1, 0])
+    batched = BatchPlannedPath([ell(), slanted()], 4, which=which)
+    scalars = [slanted(), ell(), slanted(), ell()]
+    walks = [[(1.0 + 0.05 * k, 2.3 + 0.02 * k), (0.08 * k, 0.0), (4.5 - 0.02 * k, 3.5 + 0.03 * k),
+              (min(0.1 * k, 4.3), 0.3)] for k in range(120)]
+    sample_both(scalars, batched, 0.1, walks)
+    batched.take(np.array([3, 0]))
+    for k in range(120, 130):
+        robots = [walks[-1][3], walks[-1][0]]
+        got = batched.sample(k, 0.1 * k, 0.1, arr([r[0] for r in robots]), arr([r[1] for r in robots]))
+        for i, (scalar, robot) in enumerate(zip([scalars[3], scalars[0]], robots, strict=True)):
+            want = scalar.sample(0.1 * k, Pose2D(robot[0], robot[1], 0.0))
+            assert (got.x_m[i], got.y_m[i], got.v_d[i]) == pytest.approx((want.pose.x_m, want.pose.y_m, want.v_d),
+                                                                        **EXACT)
+
+
+def test_planned_paths_of_one_batch_must_share_the_rovers_dynamics() -> None:
+    slower = ProfileLimits(max_speed_mps=1.0, max_turn_rate_radps=5.0, max_wheel_rim_mps=1.2, track_width_m=0.4,
+                           max_accel_mps2=0.25, max_ang_accel_radps2=2.0, actuator_lag_s=0.1)
+    with pytest.raises(ValueError, match="the references of one batch need the same acceleration"):
+        BatchPlannedPath([PlannedWaypointPath(ELL, 1.0, 0.5, PLANNED_LIMITS),
+                          PlannedWaypointPath(SLANTED, 1.0, 0.5, slower)], 2, which=np.array([0, 1]))
+
+
+def test_candidates_measured_against_different_paths_each_get_their_trackers_distance() -> None:
+    first = Polyline([(0.0, 0.0), (6.0, 0.0), (6.0, 1.0), (0.0, 1.0)])
+    second = Polyline(SLANTED)
+    which = np.array([0, 1, 1, 0])
+    distance = BatchPathDistance([first, second], 4, window_m=2.0, which=which)
+    trackers = [PathTracker([first, second][w], window_m=2.0) for w in which]
+    walks = [[(0.2 * k, 0.1), (1.0 + 0.05 * k, 2.3 + 0.02 * k), (4.5 - 0.02 * k, 3.5 + 0.03 * k),
+              (6.0 - 0.2 * k, 0.9)] for k in range(30)]
+    for k in range(30):
+        got = distance.distance(arr([w[0] for w in walks[k]]), arr([w[1] for w in walks[k]]))
+        for i, tracker in enumerate(trackers):
+            assert got[i] == pytest.approx(abs(tracker.project(*walks[k][i]).distance_m), **EXACT), (k, i)
+
+
 def test_a_reference_without_a_batch_form_is_refused_by_name() -> None:
     class Standing:
         kind = "standing"
