@@ -668,6 +668,17 @@ def test_candidates_measured_against_different_paths_each_get_their_trackers_dis
             assert got[i] == pytest.approx(abs(tracker.project(*walks[k][i]).distance_m), **EXACT), (k, i)
 
 
+def test_the_point_at_any_arc_length_is_the_scalar_paths() -> None:
+    # Asked without a hint (a fresh search), anywhere along, before and past the path.
+    reference = WaypointPath(SLANTED, 1.0, 0.0, 0.0)
+    batched = BatchWaypointPath(WaypointPath(SLANTED, 1.0, 0.0, 0.0), 1)
+    s = arr([-1.0, 0.0, 0.7, 3.1622776601683795, 4.0, 7.5, reference.length_m, 20.0])
+    x, y, th = batched.pose_at(s)
+    for i, s_i in enumerate(s.tolist()):
+        want = reference.pose_at(s_i)
+        assert (x[i], y[i], th[i]) == pytest.approx((want.x_m, want.y_m, want.theta_rad), **EXACT), s_i
+
+
 def test_a_reference_without_a_batch_form_is_refused_by_name() -> None:
     class Standing:
         kind = "standing"
