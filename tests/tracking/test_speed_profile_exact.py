@@ -132,6 +132,10 @@ def test_the_lead_is_free_then_bounded_linearly() -> None:
     assert lead_factor(2.0, 1.0, 2.0) == 0.0
     assert lead_factor(3.0, 1.0, 2.0) == 0.0
     assert lead_factor(-1.0, 0.0, 1.0) == 1.0
+    # No room between the two (free = most, as a path allowing no lead has): up to it all, past it none.
+    assert lead_factor(0.0, 0.0, 0.0) == 1.0
+    assert lead_factor(0.5, 0.5, 0.5) == 1.0
+    assert lead_factor(0.5000001, 0.5, 0.5) == 0.0
 
 
 def test_corner_curvature_ramps_holds_and_ramps_down() -> None:
@@ -149,6 +153,9 @@ def test_corner_curvature_ramps_holds_and_ramps_down() -> None:
     assert corner_curvature(0.6, 2.0, 0.0, 0.5) == 0.0
     # Before the start with no ramps: the peak, not a division by the zero ramp.
     assert corner_curvature(-0.1, 2.0, 0.0, 0.5) == 2.0
+    # At the end of a ramp the curvature is the peak itself, not the ramp's rounding of it
+    # (0.1 * 3 / 3 is 0.10000000000000002 in floats).
+    assert corner_curvature(3.0, 0.1, 3.0, 1.0) == 0.1
 
 
 def test_transition_length_is_v_squared_kappa_over_alpha() -> None:
