@@ -746,18 +746,7 @@ def _search_rows(starts: Array, shifted_starts: Array, s_m: Array, shift: float 
     ``np.searchsorted(starts, s, side="right") - 1`` gives within each row's own run of ``starts``.
     Searched among the shifted values (each reference's run of arc length apart from the others');
     the comparisons on the unshifted ones then settle a row that the shift's rounding put one off."""
-    index = np.minimum(np.maximum(np.searchsorted(shifted_starts, s_m + shift, side="right") - 1, lo), hi)
-    while True:
-        back = (index > lo) & (starts[index] > s_m)
-        if not back.any():
-            break
-        index = index - back
-    while True:
-        on = (index < hi) & (starts[np.minimum(index + 1, hi)] <= s_m)
-        if not on.any():
-            break
-        index = index + on
-    return np.asarray(index, dtype=np.int64)
+    return _settle(starts, s_m, np.searchsorted(shifted_starts, s_m + shift, side="right") - 1, lo, hi)
 
 
 class BatchPredictor:
