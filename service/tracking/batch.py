@@ -183,19 +183,21 @@ def apply_limits(v_c: Array, w_c: Array, v_prev: Array, w_prev: Array, dt_s: flo
     if limits.min_turn_radius_m > 0.0:  # the curvature's own limit first, as the scalar one
         radius = limits.min_turn_radius_m
         w_c = np.where(np.abs(w_c) * radius > np.abs(v_c), np.copysign(np.abs(v_c) / radius, w_c), w_c)
-    abs_v, abs_w = np.abs(v_c), np.abs(w_c)
-    scale = np.where(abs_v > limits.max_speed_mps, np.minimum(1.0, limits.max_speed_mps / abs_v), 1.0)
-    scale = np.where(abs_w > limits.max_turn_rate_radps,
-                     np.minimum(scale, limits.max_turn_rate_radps / abs_w), scale)
-    fastest_wheel_radps = (abs_v + 0.5 * limits.track_width_m * abs_w) / limits.wheel_radius_m
-    scale = np.where(fastest_wheel_radps > limits.max_wheel_speed_radps,
-                     np.minimum(scale, limits.max_wheel_speed_radps / fastest_wheel_radps), scale)
-    v_sat, w_sat = v_c * scale, w_c * scale
-    dv, dw = v_sat - v_prev, w_sat - w_prev
-    abs_dv, abs_dw = np.abs(dv), np.abs(dw)
-    room_v, room_w = limits.max_accel_mps2 * dt_s, limits.max_ang_accel_radps2 * dt_s
-    fraction = np.where(abs_dv > room_v, np.minimum(1.0, room_v / abs_dv), 1.0)
-    fraction = np.where(abs_dw > room_w, np.minimum(fraction, room_w / abs_dw), fraction)
+    # A zero speed or change divides by zero where np.where then keeps 1.0: no warning for it.
+    with np.errstate(divide="ignore"):
+        abs_v, abs_w = np.abs(v_c), np.abs(w_c)
+        scale = np.where(abs_v > limits.max_speed_mps, np.minimum(1.0, limits.max_speed_mps / abs_v), 1.0)
+        scale = np.where(abs_w > limits.max_turn_rate_radps,
+                         np.minimum(scale, limits.max_turn_rate_radps / abs_w), scale)
+        fastest_wheel_radps = (abs_v + 0.5 * limits.track_width_m * abs_w) / limits.wheel_radius_m
+        scale = np.where(fastest_wheel_radps > limits.max_wheel_speed_radps,
+                         np.minimum(scale, limits.max_wheel_speed_radps / fastest_wheel_radps), scale)
+        v_sat, w_sat = v_c * scale, w_c * scale
+        dv, dw = v_sat - v_prev, w_sat - w_prev
+        abs_dv, abs_dw = np.abs(dv), np.abs(dw)
+        room_v, room_w = limits.max_accel_mps2 * dt_s, limits.max_ang_accel_radps2 * dt_s
+        fraction = np.where(abs_dv > room_v, np.minimum(1.0, room_v / abs_dv), 1.0)
+        fraction = np.where(abs_dw > room_w, np.minimum(fraction, room_w / abs_dw), fraction)
     limited = fraction < 1.0
     return (np.where(limited, v_prev + fraction * dv, v_sat), np.where(limited, w_prev + fraction * dw, w_sat))
 
@@ -703,7 +705,8 @@ class BatchPlannedPath:
         smoothing_s = self.limits.speed_smoothing_s
         ahead_m = np.minimum(self.s_d_m + self._v_r * smoothing_s, length)
         free, most = self.free_lead_m, self.max_lead_m
-        lead_factor = np.where(lead <= free, 1.0, np.where(lead >= most, 0.0, (most - lead) / (most - free)))
+        with np.errstate(divide="ignore", invalid="ignore"):  # most == free: np.where never picks the ramp
+            lead_factor = np.where(lead <= free, 1.0, np.where(lead >= most, 0.0, (most - lead) / (most - free)))
         figures = (self._shift, length, self._base, self._top, self._interval_lo, self._interval_hi)
         self._d_interval = _settle(self._speed_bounds, self.s_d_m, self._d_interval, self._interval_lo,
                                    self._interval_hi)
