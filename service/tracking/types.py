@@ -34,7 +34,7 @@ def require_finite(where: str, names: str, *values: float) -> None:
 
 
 def wrap_angle_rad(angle_rad: float) -> float:
-    """Wrap an angle into [-pi, pi)."""
+    """Wrap an angle into [-pi, pi) (an angle within an ulp below -pi rounds to +pi: the same heading)."""
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
