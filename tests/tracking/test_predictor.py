@@ -9,8 +9,9 @@ import pytest
 
 from service.config import ControllerConfig, DaemonConfig
 from service.tracking.batch import BatchPredictor
+from service.tracking.control import local_error
 from service.tracking.limits import RoverLimits
-from service.tracking.paths import PlannedWaypointPath
+from service.tracking.paths import PlannedWaypointPath, WaypointPath
 from service.tracking.predictor import PredictorParams, lagged_twist, predict_pose
 from service.tracking.speed_profile import ProfileLimits
 from service.tracking.tracker import Tracker, predictor_lag_of
@@ -146,3 +147,20 @@ def test_the_predictor_is_on_for_a_planned_path_and_off_for_the_paper_and_the_ba
     unpredicted = Tracker(planned(0.3), DaemonConfig().control.controller.build(), ROVER, predictor_lag_s=0.0)
     assert unpredicted.predictor is None
     assert isinstance(unpredicted.reference, PlannedWaypointPath) and unpredicted.reference.kappa_ahead_s == 0.3
+
+
+def test_the_papers_waypoint_path_predicts_nothing() -> None:
+    paper = WaypointPath(LOOP, 1.0, 0.5, 0.5)
+    assert predictor_lag_of(paper) == 0.0
+    assert Tracker(paper, DaemonConfig().control.controller.build(), ROVER).predictor is None
+
+
+def test_from_rest_with_nothing_sent_the_predicted_pose_is_the_measured_one() -> None:
+    """The predictor's twist model starts at rest: before any command the rover is where it was measured."""
+    tracker = Tracker(planned(0.3), DaemonConfig().control.controller.build(), ROVER)
+    assert tracker.predictor is not None
+    pose = Pose2D(0.2, -0.1, 0.3)
+    step = tracker.step(0.0, pose, 0.0)
+    e = local_error(pose, step.desired)
+    # (equal up to the heading's wrap, which rounds in the last bits)
+    assert (step.e_D_m, step.e_L_m, step.e_theta_rad) == pytest.approx((e.e_D, e.e_L, e.e_theta), rel=0.0, abs=1e-12)

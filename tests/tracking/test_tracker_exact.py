@@ -13,12 +13,13 @@ from service.tracking.control import (
     NeurodynamicController,
     NeurodynamicGains,
     ShuntingParams,
+    local_error,
     shunting_step,
 )
-from service.tracking.limits import RoverLimits
+from service.tracking.limits import RoverLimits, apply_limits
 from service.tracking.paths import Line, TimeWarp, Trajectory
 from service.tracking.tracker import Tracker
-from service.tracking.types import NonFiniteInputError, Pose2D, require_finite, wrap_angle_rad
+from service.tracking.types import NonFiniteInputError, Pose2D, Twist2D, require_finite, wrap_angle_rad
 
 GAINS = NeurodynamicGains(k2=5.0, k3=2.0, neuron=ShuntingParams(A=5.0, B=3.0, D=3.0))
 
@@ -105,3 +106,14 @@ def test_require_finite_refuses_a_call_whose_names_do_not_match_its_values() -> 
     # A miscounted call must not let the NaN through unnamed.
     with pytest.raises(ValueError, match="zip"):
         require_finite("here", "a", 1.0, math.nan)
+
+
+def test_finite_values_whose_sum_overflows_are_not_refused() -> None:
+    """The hot path's checks sum their inputs first; an overflowing sum of finite values is no error."""
+    far = Pose2D(1e308, 1e308, 0.0)
+    e = local_error(far, far)
+    assert (e.e_D, e.e_L, e.e_theta) == (0.0, 0.0, 0.0)
+    limits = RoverLimits(max_speed_mps=1.0, max_turn_rate_radps=1.0, max_wheel_speed_radps=100.0,
+                         max_accel_mps2=1.0, max_ang_accel_radps2=1.0, wheel_radius_m=0.1, track_width_m=0.5)
+    twist = apply_limits(1e308, 1e308, Twist2D(0.0, 0.0), 0.01, limits).twist
+    assert abs(twist.v_mps) <= 0.01 and abs(twist.w_radps) <= 0.01  # within one step's acceleration
