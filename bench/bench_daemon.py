@@ -215,11 +215,13 @@ class _Watcher:
         self.tracking = asyncio.Event()
         self.command_times: list[float] = []
         self.keep_commands = False
+        self.cycles_seen = 0
 
     def write(self, topic: str, message: dict[str, Any], log_time_ns: int | None = None) -> None:
         if topic == "/wheels/command":
             if self.keep_commands:
                 self.command_times.append(message["t_monotonic_s"])
+                self.cycles_seen += 1
         elif topic == "/state" and message["to_state"] == "tracking":
             self.tracking_since = time.monotonic()
             self.tracking.set()
@@ -371,6 +373,39 @@ class _suppress_cancel:
 
 # --- children: one measurement per process, a JSON line on stdout ---------------------------------------------------
 
+#: A file to write a cProfile of the event loop's thread to, over a child's measurement window (the
+#: ``--profile`` option; the profiler's own cost inflates every figure of that run: for where, not how much).
+PROFILE_ENV = "NEUROTRACK_BENCH_PROFILE"
+
+
+def start_profile() -> Any:
+    path = os.environ.get(PROFILE_ENV)
+    if not path:
+        return None
+    import cProfile
+
+    profiler = cProfile.Profile(time.thread_time)  # CPU time of this thread: GIL and select waits left out
+    profiler.enable()
+    return profiler
+
+
+def stop_profile(profiler: Any, cycles: int) -> None:
+    """Write the profile (``pstats`` format) and print its top functions per control cycle to stderr."""
+    if profiler is None:
+        return
+    import pstats
+
+    profiler.disable()
+    path = os.environ[PROFILE_ENV]
+    profiler.dump_stats(path)
+    stats = pstats.Stats(profiler, stream=sys.stderr)
+    total_s = sum(entry[2] for entry in stats.stats.values())  # type: ignore[attr-defined]
+    print(f"profile: {path}; {cycles} cycles, {1e6 * total_s / max(cycles, 1):.0f} us of own time per "
+          "cycle on the event loop's thread (profiled)", file=sys.stderr)
+    stats.sort_stats("cumulative").print_stats(45)
+
+
+
 
 def child_can_daemon(rate_hz: float, record: bool, seconds: float, measure: str) -> dict[str, Any]:
     """The CAN daemon with the simulator on its own thread: its CPU, or its loop's cycles, or pose->wire."""
@@ -392,6 +427,7 @@ def child_can_daemon(rate_hz: float, record: bool, seconds: float, measure: str)
             await watcher.tracking.wait()
             await asyncio.sleep(1.0)  # past the start ramp
             threads0 = daemon_threads_cpu_s(simulator.native_ids)
+            profiler = start_profile()
             cpu0, sim0, t0 = process_cpu_s(), simulator.cpu_s(), time.monotonic()
             watcher.keep_commands = True
             if listener is not None:
@@ -402,6 +438,7 @@ def child_can_daemon(rate_hz: float, record: bool, seconds: float, measure: str)
                 listener.recording = False
             cpu1, sim1, t1 = process_cpu_s(), simulator.cpu_s(), time.monotonic()
             threads1 = daemon_threads_cpu_s(simulator.native_ids)
+            stop_profile(profiler, watcher.cycles_seen)
             result["threads"] = {name: (threads1[name] - threads0.get(name, 0.0)) / (t1 - t0) for name in threads1}
             result["cpu_fraction"] = ((cpu1 - cpu0) - (sim1 - sim0)) / (t1 - t0)
             result["simulator_fraction"] = (sim1 - sim0) / (t1 - t0)
