@@ -60,6 +60,7 @@ from drivers.odrive.protocol import (
     CMD_GET_ENCODER_ESTIMATES,
     CMD_GET_ERROR,
     CMD_HEARTBEAT,
+    CMD_ID_BITS,
     HOST_TO_AXIS,
     KERNEL_FILTER_INTERFACES,
     NODE_ID_MAX,
@@ -172,6 +173,13 @@ class _AxisRecord:
         object.__setattr__(self, name, value)
         if name != "_snapshot":
             object.__setattr__(self, "_snapshot", None)
+
+    def set_estimate(self, wheel_pos_rad: float, wheel_vel_radps: float, estimate_monotonic_s: float) -> None:
+        """The three fields of an encoder estimate at once (one snapshot dropped, not three)."""
+        object.__setattr__(self, "wheel_pos_rad", wheel_pos_rad)
+        object.__setattr__(self, "wheel_vel_radps", wheel_vel_radps)
+        object.__setattr__(self, "estimate_monotonic_s", estimate_monotonic_s)
+        object.__setattr__(self, "_snapshot", None)
 
     def snapshot(self) -> AxisSnapshot:
         snapshot = self._snapshot
@@ -532,7 +540,7 @@ class OdriveCanLink(Link):
     def wheel_rad(self, side: str, motor_turns: float) -> float:
         """This axis's motor turns to wheel radians (forward positive)."""
         axis = self._axes[side]
-        return motor_turns * axis.config.direction / self.gear_ratio * 2.0 * math.pi
+        return motor_turns * (axis.config.direction / self.gear_ratio * 2.0 * math.pi)
 
     def send_to_axis(self, side: str, cmd_id: int, signals: Mapping[str, float]) -> bool:
         """Encode and send one command to an axis; never raises. True if it went out."""
@@ -585,7 +593,8 @@ class OdriveCanLink(Link):
         self._tx_failures_in_row = 0
         self._maybe_up()
         if self._tap is not None:
-            self._emit_tap("/can/tx", msg, time.monotonic(), name, signals)
+            self._emit_tap("/can/tx", msg, time.monotonic(), name, signals,
+                           finite=signals is not None and all(map(math.isfinite, signals.values())))
         return True
 
     def _on_send_failed(self, exc: Exception) -> None:
@@ -746,7 +755,7 @@ class OdriveCanLink(Link):
             self._tap_rx(msg, t)
             return
         try:
-            signals = codec.decode(cmd_id, bytes(msg.data))
+            signals = codec.decode(cmd_id, msg.data)
         except FrameError as exc:
             self._counters["malformed"] += 1
             self._log.log(f"malformed-{cmd_id}", logging.WARNING, "CAN: node %d: malformed frame ignored: %s",
@@ -754,7 +763,7 @@ class OdriveCanLink(Link):
             self._tap_rx(msg, t)
             return
         name = codec.name(cmd_id)
-        if not all(math.isfinite(v) for v in signals.values()):
+        if codec.may_be_nonfinite(cmd_id) and not all(map(math.isfinite, signals.values())):
             self._counters["nonfinite"] += 1
             self._log.log(f"nonfinite-{cmd_id}", logging.WARNING,
                           "CAN: node %d: %s with non-finite values ignored: %s", node_id, name, signals)
@@ -767,7 +776,8 @@ class OdriveCanLink(Link):
             self._on_estimates(axis, signals, t)
         else:
             self._on_get_error(axis, signals)
-        self._tap_rx(msg, t, name, signals)
+        if self._tap is not None:
+            self._emit_tap("/can/rx", msg, t, name, signals, finite=True)
 
     def _on_heartbeat(self, axis: _AxisRecord, signals: Mapping[str, float], t: float) -> None:
         self._counters["heartbeats"] += 1
@@ -812,11 +822,10 @@ class OdriveCanLink(Link):
 
     def _on_estimates(self, axis: _AxisRecord, signals: Mapping[str, float], t: float) -> None:
         self._counters["encoder_estimates"] += 1
-        pos_rad = self.wheel_rad(axis.side, signals["Pos_Estimate"])
-        vel_radps = self.wheel_rad(axis.side, signals["Vel_Estimate"])
-        axis.wheel_pos_rad = pos_rad
-        axis.wheel_vel_radps = vel_radps
-        axis.estimate_monotonic_s = t
+        to_wheel_rad = axis.config.direction / self.gear_ratio * 2.0 * math.pi  # as wheel_rad() does
+        pos_rad = signals["Pos_Estimate"] * to_wheel_rad
+        vel_radps = signals["Vel_Estimate"] * to_wheel_rad
+        axis.set_estimate(pos_rad, vel_radps, t)
         for listener in self._estimate_listeners:
             listener(axis.side, pos_rad, vel_radps, t)
 
@@ -840,25 +849,27 @@ class OdriveCanLink(Link):
             self._emit_tap("/can/rx", msg, t, name, signals)
 
     def _emit_tap(self, topic: str, msg: can.Message, t: float, name: str | None,
-                  signals: Mapping[str, Any] | None) -> None:
+                  signals: Mapping[str, Any] | None, *, finite: bool = False) -> None:
+        """One frame on the raw tap. ``finite``: ``signals`` is a fresh dict of finite numbers (a
+        decoded frame that passed the finiteness check), which the record takes over as it is."""
         tap = self._tap
         if tap is None:
             return
-        record: dict[str, Any] = {
-            "t_monotonic_s": t,
-            **({"lag_s": self._last_lag_s} if topic == "/can/rx" else {}),
-            "arbitration_id": int(msg.arbitration_id),
-            "dlc": int(msg.dlc),
-            "data_hex": bytes(msg.data).hex(),
-            "is_error_frame": bool(msg.is_error_frame),
-            "is_remote_frame": bool(msg.is_remote_frame),
-        }
+        record: dict[str, Any] = {"t_monotonic_s": t}
+        if topic == "/can/rx":
+            record["lag_s"] = self._last_lag_s
+        arbitration = msg.arbitration_id
+        record["arbitration_id"] = arbitration
+        record["dlc"] = msg.dlc
+        record["data_hex"] = msg.data.hex()
+        record["is_error_frame"] = bool(msg.is_error_frame)
+        record["is_remote_frame"] = bool(msg.is_remote_frame)
         if not msg.is_error_frame and not msg.is_extended_id:
-            record["node_id"] = split_arbitration_id(msg.arbitration_id)[0]
+            record["node_id"] = (arbitration >> CMD_ID_BITS) & NODE_ID_MAX
         if name is not None:
             record["name"] = name
         if signals is not None:
-            record["signals"] = {
+            record["signals"] = signals if finite and type(signals) is dict else {
                 key: (_json_safe(value) if isinstance(value, float) else value) for key, value in signals.items()
             }
         try:

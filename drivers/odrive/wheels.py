@@ -48,6 +48,9 @@ class OdriveWheels(Actuator):
         #: Heartbeat counts at arming: later heartbeats must still say closed loop.
         self._armed_counts: dict[str, int] = {}
         self._log = RateLimitedLog()
+        #: The last feedback and the two axis snapshots it was made from (asked for several times a
+        #: cycle; made anew only when an axis record changed, which gives it a new snapshot).
+        self._feedback: tuple[object, object, WheelFeedback | None] | None = None
 
     @property
     def armed(self) -> bool:
@@ -197,7 +200,8 @@ class OdriveWheels(Actuator):
         wheels = command.wheels
         left = link.motor_turns_per_s("left", wheels.left_radps)
         right = link.motor_turns_per_s("right", wheels.right_radps)
-        if not all(math.isfinite(v) and abs(v) <= MAX_COMMAND_TURNS_PER_S for v in (left, right)):
+        if not (math.isfinite(left) and math.isfinite(right) and abs(left) <= MAX_COMMAND_TURNS_PER_S
+                and abs(right) <= MAX_COMMAND_TURNS_PER_S):
             link.count_event("nonfinite_commands")
             self._log.log("nonfinite", logging.ERROR,
                           "wheel command ignored: left %r rad/s, right %r rad/s", wheels.left_radps,
@@ -228,15 +232,20 @@ class OdriveWheels(Actuator):
 
     def feedback(self) -> WheelFeedback | None:
         left, right = self._link.axes()
-        if (left.wheel_vel_radps is None or right.wheel_vel_radps is None
-                or left.estimate_monotonic_s is None or right.estimate_monotonic_s is None):
-            return None
-        return WheelFeedback(
-            speeds=WheelSpeeds(left_radps=left.wheel_vel_radps, right_radps=right.wheel_vel_radps),
-            left_pos_rad=left.wheel_pos_rad,
-            right_pos_rad=right.wheel_pos_rad,
-            measured_monotonic_s=max(left.estimate_monotonic_s, right.estimate_monotonic_s),
-        )
+        cached = self._feedback
+        if cached is not None and cached[0] is left and cached[1] is right:
+            return cached[2]
+        feedback = None
+        if (left.wheel_vel_radps is not None and right.wheel_vel_radps is not None
+                and left.estimate_monotonic_s is not None and right.estimate_monotonic_s is not None):
+            feedback = WheelFeedback(
+                speeds=WheelSpeeds(left_radps=left.wheel_vel_radps, right_radps=right.wheel_vel_radps),
+                left_pos_rad=left.wheel_pos_rad,
+                right_pos_rad=right.wheel_pos_rad,
+                measured_monotonic_s=max(left.estimate_monotonic_s, right.estimate_monotonic_s),
+            )
+        self._feedback = (left, right, feedback)
+        return feedback
 
     def fault(self) -> Fault | None:
         link = self._link
