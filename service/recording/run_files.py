@@ -23,9 +23,10 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import IO, Final, Literal
 
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType
 
 from service.recording import channels
+from service.recording.message_writer import MessageWriter
 
 Compression = Literal["zstd", "lz4", "none"]
 COMPRESSION: Final[Mapping[str, CompressionType]] = {
@@ -67,7 +68,7 @@ class OpenFile:
         self.stream: IO[bytes] = path.open("xb")
         try:
             fcntl.flock(self.stream.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-            self.writer = Writer(self.stream, chunk_size=chunk_size, compression=compression)
+            self.writer = MessageWriter(self.stream, chunk_size=chunk_size, compression=compression)
             self.writer.start(profile="", library=f"neurotrack {package_version()}")
         except BaseException:
             self.stream.close()
