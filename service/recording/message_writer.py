@@ -45,7 +45,7 @@ class MessageWriter(Writer):
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int,
                     sequence: int = 0) -> None:
         if not self._fast:
-            super().add_message(channel_id, log_time, data, publish_time, sequence)  # type: ignore[no-untyped-call]
+            super().add_message(channel_id, log_time, data, publish_time, sequence)
             return
         statistics = self._statistics
         assert statistics is not None
