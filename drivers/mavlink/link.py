@@ -544,10 +544,6 @@ class MavlinkLink(Link):
     def _emit_tap(self, topic: str, msg: MavMessage, t: float, sysid: int, compid: int) -> None:
         assert self._tap is not None
         try:
-            fields = msg.to_dict()
-            fields.pop("mavpackettype", None)
-            if "secret_key" in fields:  # SETUP_SIGNING: the key is never recorded
-                fields["secret_key"] = "<not recorded>"
             record = {
                 "t_monotonic_s": t,
                 "msg_type": msg.get_type(),
@@ -555,7 +551,7 @@ class MavlinkLink(Link):
                 "sysid": sysid,
                 "compid": compid,
                 "seq": msg.get_seq(),
-                "fields": _json_safe(fields),
+                "fields": tap_fields(msg),
             }
             self._tap(topic, record)
         except Exception:
@@ -565,6 +561,27 @@ class MavlinkLink(Link):
 
 def _address(address: Any) -> str:
     return f"{address[0]}:{address[1]}" if address is not None else "-"
+
+
+def tap_fields(msg: MavMessage) -> dict[str, Any]:
+    """A message's fields for the raw tap: ``msg.to_dict()`` without its ``mavpackettype``, made
+    JSON-safe (:func:`_json_safe`), the signing key of a SETUP_SIGNING never recorded. The same dict,
+    built without ``to_dict``'s call per field for the numbers that make up nearly every field: a
+    few hundred messages a second pass here."""
+    fields: dict[str, Any] = {}
+    isfinite = math.isfinite
+    for name in msg._fieldnames:
+        value = getattr(msg, name)
+        kind = type(value)
+        if kind is float:
+            fields[name] = value if isfinite(value) else None
+        elif kind is int:
+            fields[name] = value
+        else:  # text, arrays: as to_dict gives them (format_attr), then JSON-safe
+            fields[name] = _json_safe(msg.format_attr(name))
+    if "secret_key" in fields:  # SETUP_SIGNING: the key is never recorded
+        fields["secret_key"] = "<not recorded>"
+    return fields
 
 
 def _json_safe(value: Any) -> Any:
