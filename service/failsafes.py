@@ -74,9 +74,12 @@ class FailsafeMonitor:
         R = self.config.rover.wheel_radius_m
         command = self.last_command()
         commanded = wheel_speeds_from_twist(command.v_mps, command.w_radps, R, self.config.rover.track_width_m)
-        errors = {"left": (commanded.left_radps, feedback.speeds.left_radps),
-                  "right": (commanded.right_radps, feedback.speeds.right_radps)}
-        worst_side, (worst_cmd, worst_meas) = max(errors.items(), key=lambda kv: abs(kv[1][0] - kv[1][1]))
+        speeds = feedback.speeds
+        # The wheel further off its command (the left one on a tie).
+        if abs(commanded.right_radps - speeds.right_radps) > abs(commanded.left_radps - speeds.left_radps):
+            worst_side, worst_cmd, worst_meas = "right", commanded.right_radps, speeds.right_radps
+        else:
+            worst_side, worst_cmd, worst_meas = "left", commanded.left_radps, speeds.left_radps
         if abs(worst_cmd - worst_meas) * R <= self.config.failsafe.wheel_follow_tolerance_mps:
             self._wheel_off_since = None
             return None

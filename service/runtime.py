@@ -338,7 +338,8 @@ class ControlLoop:
                 tracker.last_command = target
                 continue
             pose = sample.pose
-            if not all(math.isfinite(v) for v in (pose.x_m, pose.y_m, pose.theta_rad, sample.measured_monotonic_s)):
+            if not (math.isfinite(pose.x_m) and math.isfinite(pose.y_m) and math.isfinite(pose.theta_rad)
+                    and math.isfinite(sample.measured_monotonic_s)):
                 return Ending(f"bad pose from {self.pose_source.name}: not finite: {pose}", "failsafe")
             try:
                 step = tracker.step(now - t0, sample.pose, sample.measured_monotonic_s)
@@ -351,7 +352,7 @@ class ControlLoop:
             final = apply_limits(step.v_c_mps, step.w_c_radps, self._last_command,
                                  max(now - self._last_command_s, 0.0), self.limits)
             sent = final.twist
-            if sent != Twist2D(step.v_c_mps, step.w_c_radps):
+            if (sent.v_mps, sent.w_radps) != (step.v_c_mps, step.w_c_radps):
                 # The step records what was sent, so its metrics judge the wheels' real commands.
                 step.v_c_mps, step.w_c_radps = sent.v_mps, sent.w_radps
                 step.wheels = wheel_speeds_from_twist(sent.v_mps, sent.w_radps, self.config.rover.wheel_radius_m,

@@ -61,13 +61,13 @@ from drivers.odrive.protocol import (
     CMD_GET_ERROR,
     CMD_HEARTBEAT,
     CMD_ID_BITS,
+    CMD_ID_MASK,
     HOST_TO_AXIS,
     KERNEL_FILTER_INTERFACES,
     NODE_ID_MAX,
     AxisState,
     arbitration_id,
     describe_error_frame,
-    split_arbitration_id,
 )
 
 logger = logging.getLogger(__name__)
@@ -727,7 +727,8 @@ class OdriveCanLink(Link):
             self._counters["unknown_id"] += 1
             self._tap_rx(msg, t)
             return
-        node_id, cmd_id = split_arbitration_id(msg.arbitration_id)
+        arbitration = msg.arbitration_id  # split_arbitration_id(), inline: every frame passes here
+        node_id, cmd_id = (arbitration >> CMD_ID_BITS) & NODE_ID_MAX, arbitration & CMD_ID_MASK
         axis = self._by_node.get(node_id)
         if axis is None:
             self._counters["unknown_id"] += 1

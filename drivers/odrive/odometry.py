@@ -130,7 +130,8 @@ class WheelOdometry(PoseSource):
         track.vel_radps = vel_radps
         track.t_s = t_s
         track.fresh = True
-        if all(self._tracks[s].fresh for s in SIDES):
+        tracks = self._tracks
+        if tracks["left"].fresh and tracks["right"].fresh:
             self._integrate()
 
     def _integrate(self) -> None:
