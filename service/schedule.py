@@ -35,12 +35,16 @@ if hasattr(selectors, "EpollSelector"):
         fires after 1 ms. A 1 kHz schedule then wakes 0.5-1 ms late every cycle, and any hiccup on
         top is a missed period. ``select()`` takes microseconds, and the epoll descriptor itself is
         readable while any descriptor it watches has an event: so a wait with a timeout is a
-        ``select()`` on that one descriptor, then the events are taken with a zero timeout. (Should
-        the epoll descriptor be numbered past select()'s limit, the wait is epoll's own.)"""
+        ``select()`` on that one descriptor, then the events are taken with a zero timeout; a wait
+        that timed out with nothing readable returns no events without asking epoll (what arrived
+        meanwhile is taken on the loop's next turn, which follows at once). (Should the epoll
+        descriptor be numbered past select()'s limit, the wait is epoll's own.)"""
 
         def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
             if timeout is not None and timeout > 0.0 and self.fileno() < SELECT_FD_LIMIT:
-                select.select([self.fileno()], [], [], timeout)
+                readable, _, _ = select.select([self.fileno()], [], [], timeout)
+                if not readable:
+                    return []
                 timeout = 0.0
             return super().select(timeout)
 
