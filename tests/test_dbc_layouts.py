@@ -170,3 +170,36 @@ def test_the_encoded_frame_goes_to_the_node() -> None:
     msg = CODEC.encode(5, 0x0D, {"Input_Vel": -1.25, "Input_Torque_FF": 0.5})
     assert msg.arbitration_id == 5 << 5 | 0x0D and not msg.is_extended_id
     assert struct.unpack("<ff", msg.data) == (-1.25, 0.5)
+
+
+@pytest.mark.parametrize("remote", [False, True])
+def test_a_frame_copies_itself_as_a_plain_message_with_its_own_payload(remote: bool) -> None:
+    import copy
+
+    import can
+
+    frame = CODEC.remote_request(3, 0x09) if remote else CODEC.encode(3, 0x0D, {"Input_Vel": 2.0,
+                                                                                "Input_Torque_FF": -1.0})
+    frame.channel = "vcan0"
+    frame.timestamp = 12.5
+    ours = copy.deepcopy(frame)
+    stock = can.Message.__deepcopy__(frame, {})
+    assert type(ours) is can.Message
+    assert all(getattr(ours, name) == getattr(stock, name) for name in can.Message.__slots__ if name != "__weakref__")
+    assert ours.equals(stock, timestamp_delta=None) and ours.timestamp == stock.timestamp
+    assert ours.data is not frame.data
+    if not remote:
+        frame.data[0] ^= 0xFF  # the copy keeps its own payload
+        assert ours.data == stock.data != frame.data
+
+
+def test_frames_cross_the_virtual_bus_unchanged() -> None:
+    import can
+
+    with can.Bus(interface="virtual", channel="layouts-copy", preserve_timestamps=True) as sender, \
+            can.Bus(interface="virtual", channel="layouts-copy") as receiver:
+        frame = CODEC.encode(7, 0x0D, {"Input_Vel": 0.75, "Input_Torque_FF": 0.0})
+        sender.send(frame)
+        got = receiver.recv(1.0)
+        assert got is not None and type(got) is can.Message
+        assert (got.arbitration_id, bytes(got.data), got.is_extended_id) == (7 << 5 | 0x0D, bytes(frame.data), False)

@@ -15,6 +15,7 @@ cantools, so that a refusal is cantools' own.
 
 from __future__ import annotations
 
+import copy
 import struct
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -27,6 +28,33 @@ from cantools.database.conversion import IdentityConversion
 
 from drivers.interfaces import DriverInitError
 from drivers.odrive.protocol import REQUIRED_MESSAGES, arbitration_id
+
+
+class CanFrame(can.Message):
+    """A ``can.Message`` that copies itself cheaply. python-can's ``virtual`` bus (the embedded
+    demo's, the tests') deep-copies every frame it sends, once per receiver, and ``Message``'s own
+    ``__deepcopy__`` copies the payload through ``copy``'s generic path (``__reduce_ex__``), some ten
+    microseconds a frame. The copy made here is the same plain ``can.Message``, with its own copy of
+    the payload. On SocketCAN a send is a socket write and no copy is made."""
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict[int, Any] | None) -> can.Message:
+        channel = self.channel
+        return can.Message(
+            timestamp=self.timestamp,
+            arbitration_id=self.arbitration_id,
+            is_extended_id=self.is_extended_id,
+            is_remote_frame=self.is_remote_frame,
+            is_error_frame=self.is_error_frame,
+            channel=channel if channel is None or type(channel) in (str, int) else copy.deepcopy(channel, memo),
+            dlc=self.dlc,
+            data=bytearray(self.data),
+            is_fd=self.is_fd,
+            is_rx=self.is_rx,
+            bitrate_switch=self.bitrate_switch,
+            error_state_indicator=self.error_state_indicator,
+        )
 
 
 class FrameError(ValueError):
@@ -186,7 +214,7 @@ class CanSimpleCodec:
         data = None if layout is None else layout.encode(signals)
         if data is None:
             data = self._by_cmd[cmd_id].encode(dict(signals), scaling=True, strict=True)
-        return can.Message(
+        return CanFrame(
             arbitration_id=arbitration_id(node_id, cmd_id),
             data=data,
             is_extended_id=False,
@@ -195,7 +223,7 @@ class CanSimpleCodec:
     def remote_request(self, node_id: int, cmd_id: int) -> can.Message:
         """An RTR frame asking the axis for a ``Get_*`` message."""
         message = self._by_cmd[cmd_id]
-        return can.Message(
+        return CanFrame(
             arbitration_id=arbitration_id(node_id, cmd_id),
             is_extended_id=False,
             is_remote_frame=True,

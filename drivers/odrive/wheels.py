@@ -263,8 +263,9 @@ class OdriveWheels(Actuator):
         if link.bus_off:
             return Fault(f"CAN {link.channel}: controller is bus-off")
         opened = link.opened_monotonic_s
-        for side in SIDES:
-            axis = link.axis(side)
+        left, right = link.axes()  # one snapshot of each axis for every check below
+        axes = (("left", left), ("right", right))
+        for side, axis in axes:
             if axis.heartbeat_monotonic_s is None:
                 if opened is not None and now - opened > link.heartbeat_timeout_s:
                     return Fault(f"{self._label(side)}: no heartbeat heard since the link opened")
@@ -273,8 +274,7 @@ class OdriveWheels(Actuator):
             if age > link.heartbeat_timeout_s:
                 return Fault(f"{self._label(side)}: no heartbeat for {age:.2f} s "
                              f"(timeout {link.heartbeat_timeout_s:.2f} s)")
-        for side in SIDES:
-            axis = link.axis(side)
+        for side, axis in axes:
             if axis.axis_error:
                 text = (f"{self._label(side)} reports axis error 0x{axis.axis_error:08X} "
                         f"({link.describe_errors(axis.axis_error)}), state {link.state_name(axis.axis_state)}")
@@ -282,8 +282,7 @@ class OdriveWheels(Actuator):
                     text += f", disarm reason 0x{axis.disarm_reason:08X} ({link.describe_errors(axis.disarm_reason)})"
                 return Fault(text)
         if self._armed:
-            for side in SIDES:
-                axis = link.axis(side)
+            for side, axis in axes:
                 if (axis.heartbeat_count > self._armed_counts.get(side, 0)
                         and axis.axis_state != AxisState.CLOSED_LOOP_CONTROL):
                     return Fault(f"{self._label(side)} left closed-loop control on its own: "
