@@ -18,6 +18,8 @@ def write(writer_class: type[Writer], compression: CompressionType, chunk_size: 
     stream = io.BytesIO()
     writer = writer_class(stream, chunk_size=chunk_size, compression=compression)
     writer.start(profile="", library="neurotrack test")
+    if isinstance(writer, MessageWriter):
+        assert writer._fast, "this mcap version's Writer is not what MessageWriter expects: the stock path ran"
     schema = writer.register_schema("s", "jsonschema", b"{}")
     channels = [writer.register_channel(topic, "json", schema) for topic in ("/a", "/b")]
     log_time = 1_700_000_000_000_000_000

@@ -5,7 +5,8 @@ the chunk's ``RecordBuilder`` (a ``struct.pack`` and a ``BytesIO.write`` per fie
 to patch the record's length): some ten Python calls per message, most of the writer thread's time at
 the daemon's few hundred messages a second. :class:`MessageWriter` packs the record's header in one
 ``struct.pack`` and keeps the same books (the statistics, the chunk's time range and message index),
-then lets the writer decide on the chunk as before. The file is byte for byte the stock writer's
+then ends the chunk where the writer would; a chunk's message indexes are written in two calls each
+rather than two per message. The file is byte for byte the stock writer's
 (``tests/test_recorder.py`` writes both and compares).
 
 It keeps those books in the writer's own attributes, which are private to ``mcap``: where they are
@@ -14,17 +15,33 @@ not what this expects (another ``mcap`` version), or chunking is off, the stock 
 
 from __future__ import annotations
 
+import itertools
 import struct
 from typing import Any, Final
 
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
 from mcap.records import MessageIndex
 from mcap.writer import Writer
 
 #: A Message record's header: opcode, record length, channel id, sequence, log time, publish time.
 _MESSAGE_HEADER: Final = struct.Struct("<BQHIQQ")
-_MESSAGE_OPCODE: Final = 0x05
+_MESSAGE_OPCODE: Final = int(Opcode.MESSAGE)
 #: The record's length counts the fields after the length: 2 + 4 + 8 + 8 bytes, then the data.
 _MESSAGE_FIELDS_BYTES: Final = 22
+#: A MessageIndex record's header: opcode, record length, channel id, length of the (time, offset) pairs.
+_INDEX_HEADER: Final = struct.Struct("<BQHI")
+_INDEX_OPCODE: Final = int(Opcode.MESSAGE_INDEX)
+
+
+class PackedMessageIndex(MessageIndex):
+    """A chunk's message index for one channel, written in two ``struct.pack`` calls rather than two
+    calls per message (the same bytes as :meth:`mcap.records.MessageIndex.write`)."""
+
+    def write(self, stream: RecordBuilder) -> None:
+        pairs_bytes = 16 * len(self.records)
+        stream.write(_INDEX_HEADER.pack(_INDEX_OPCODE, 6 + pairs_bytes, self.channel_id, pairs_bytes))
+        stream.write(struct.pack(f"<{2 * len(self.records)}Q", *itertools.chain.from_iterable(self.records)))
 
 
 class MessageWriter(Writer):
@@ -38,7 +55,7 @@ class MessageWriter(Writer):
         self._fast = (chunk_builder is not None and statistics is not None
                       and hasattr(record_writer, "_buffer") and hasattr(chunk_builder, "message_indices")
                       and hasattr(chunk_builder, "num_messages") and hasattr(statistics, "channel_message_counts")
-                      and hasattr(self, "_Writer__maybe_finalize_chunk"))
+                      and hasattr(self, "_Writer__finalize_chunk") and hasattr(self, "_Writer__chunk_size"))
         self._chunk_builder = chunk_builder
         self._statistics = statistics
 
@@ -63,11 +80,12 @@ class MessageWriter(Writer):
             chunk.message_end_time = log_time
         index = chunk.message_indices.get(channel_id)
         if not index:
-            index = chunk.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+            index = chunk.message_indices[channel_id] = PackedMessageIndex(channel_id=channel_id, records=[])
         buffer = chunk.record_writer._buffer
         index.records.append((log_time, buffer.tell()))
         chunk.num_messages += 1
         buffer.write(_MESSAGE_HEADER.pack(_MESSAGE_OPCODE, _MESSAGE_FIELDS_BYTES + len(data), channel_id, sequence,
                                           log_time, publish_time))
         buffer.write(data)
-        self._Writer__maybe_finalize_chunk()  # type: ignore[attr-defined]
+        if buffer.tell() > self._Writer__chunk_size:  # type: ignore[attr-defined]  # as __maybe_finalize_chunk
+            self._Writer__finalize_chunk()  # type: ignore[attr-defined]
