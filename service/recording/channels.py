@@ -587,19 +587,21 @@ def raw_records(message: Mapping[str, Any], topic: str = "raw traffic") -> list[
 # the cost (the recorder writes them a hundred times a second).
 _POSE_IN_FRAME_JSON: Final = (
     '{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"' + FRAME_LOCAL_NED + '","pose":{"position":'
-    '{"x":%r,"y":%r,"z":0.0},"orientation":{"x":0.0,"y":0.0,"z":%r,"w":%r}}}')
+    '{"x":%s,"y":%s,"z":0.0},"orientation":{"x":0.0,"y":0.0,"z":%s,"w":%s}}}')
 _BASE_LINK_TRANSFORM_JSON: Final = (
     '{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"' + FRAME_LOCAL_NED + '","child_frame_id":"'
-    + FRAME_BASE_LINK + '","translation":{"x":%r,"y":%r,"z":0.0},"rotation":{"x":0.0,"y":0.0,"z":%r,"w":%r}}')
+    + FRAME_BASE_LINK + '","translation":{"x":%s,"y":%s,"z":0.0},"rotation":{"x":0.0,"y":0.0,"z":%s,"w":%s}}')
 
 
-def _finite_pose(pose: Pose2D) -> tuple[float, float, float, float]:
-    """x, y and the yaw quaternion's z, w of ``pose``; ``ValueError`` (as :func:`encode`) if not finite."""
+def _finite_pose(pose: Pose2D) -> tuple[str, str, str, str]:
+    """x, y and the yaw quaternion's z, w of ``pose`` as JSON numbers (``repr``, as :func:`encode`
+    writes a float: made once for the two messages that share them); ``ValueError`` (as
+    :func:`encode`) if not finite."""
     x, y, theta = float(pose.x_m), float(pose.y_m), float(pose.theta_rad)
     if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(theta)):
         raise ValueError(f"Out of range float values are not JSON compliant: {pose}")
     half = 0.5 * theta
-    return x, y, math.sin(half), math.cos(half)
+    return repr(x), repr(y), repr(math.sin(half)), repr(math.cos(half))
 
 
 def encoded_step_messages(step: TrackerStep, time_ns: int) -> list[tuple[str, bytes]]:
