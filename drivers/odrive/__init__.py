@@ -4,7 +4,8 @@ Split by role, as python-can splits an interface into its bus, its utilities
 and its constants:
 
 - :mod:`~drivers.odrive.protocol`: command ids, axis enums, error bits, frame ids;
-- :mod:`~drivers.odrive.codec`: the project's DBC through cantools, node-aware;
+- :mod:`~drivers.odrive.codec`: the project's DBC, node-aware (struct layouts compiled from it, cantools
+  for the messages they cannot express);
 - :mod:`~drivers.odrive.link`: :class:`OdriveCanLink`, the bus, its receive
   path, what the two axes last said, the counters;
 - :mod:`~drivers.odrive.wheels`: :class:`OdriveWheels`, the actuator role;

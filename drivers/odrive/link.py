@@ -7,8 +7,9 @@ roles on top of it.
 
 The wire protocol: the 11-bit arbitration id is ``node_id << 5 | cmd_id``; the
 payloads are described by the project's DBC file (``config/odrive_cansimple.dbc``,
-frame ids of node 0), and every frame is encoded and decoded through cantools
-with it.
+frame ids of node 0), and every frame is encoded and decoded as it says: through a
+``struct`` layout compiled from it at open where the message allows, through
+cantools otherwise (:mod:`drivers.odrive.codec`).
 
 Behaviour of a real axis that this driver relies on:
 
