@@ -327,8 +327,7 @@ class AutopilotPose(PoseSource):
             self._reboot_seen.set()
 
     def _on_local_position(self, msg: MavMessage, t: float) -> None:
-        values = (msg.x, msg.y, msg.vx, msg.vy)
-        if not all(math.isfinite(v) for v in values):
+        if not (math.isfinite(msg.x) and math.isfinite(msg.y) and math.isfinite(msg.vx) and math.isfinite(msg.vy)):
             self._counts["non_finite"] += 1
             return
         time_boot_ms = int(msg.time_boot_ms)
@@ -360,7 +359,13 @@ class AutopilotPose(PoseSource):
         if self._attitudes[-1].time_boot_ms < position.time_boot_ms:
             return  # a closer attitude may still come
         self._pending = None
-        attitude = min(self._attitudes, key=lambda a: abs(a.time_boot_ms - position.time_boot_ms))
+        # The attitude nearest in time (the first of equals), as min() with a key would pick it.
+        attitude = self._attitudes[0]
+        best_ms = abs(attitude.time_boot_ms - position.time_boot_ms)
+        for candidate in self._attitudes:
+            gap_ms = abs(candidate.time_boot_ms - position.time_boot_ms)
+            if gap_ms < best_ms:
+                attitude, best_ms = candidate, gap_ms
         skew_ms = position.time_boot_ms - attitude.time_boot_ms
         offset_s = self._clock.offset_s
         if abs(skew_ms) > self._max_pair_skew_ms or offset_s is None:
