@@ -11,6 +11,10 @@ libraries once, then forks a child per mutant; the child puts the mutated code
 in place of the module (an import hook: the file on disk is never touched) and
 runs the core's test files with ``pytest -x``, those that import the module
 first. A failing test (or a collection error, or a timeout) kills the mutant.
+One unmutated run under coverage first records which tests run each line; a
+mutant is first run on the tests that ran its statement only (most are killed
+there, without collecting the rest), and one that survives them is run on every
+test before it is counted (:class:`Reach` says why).
 Hypothesis runs derandomized and without its example database, so a run is
 reproducible.
 
@@ -40,6 +44,7 @@ import os
 import select
 import signal
 import sys
+import tempfile
 import time
 import tomllib
 from collections.abc import Callable, Iterator, Sequence
@@ -140,6 +145,9 @@ class Mutant:
     after: str
     #: 1 for the first mutant with this scope, description and text; 2 for the next ...
     ordinal: int
+    #: First and last line of the innermost statement holding the mutated node: the lines whose
+    #: coverage says which tests can reach the mutant.
+    statement_lines: tuple[int, int] = (0, 0)
 
     def key(self) -> str:
         """Stable across edits elsewhere in the file (no line numbers)."""
@@ -153,14 +161,17 @@ def _is_docstring(node: ast.AST, parent: ast.AST | None) -> bool:
             and isinstance(node.value.value, str) and isinstance(body, list) and bool(body) and body[0] is node)
 
 
-def _walk(tree: ast.AST) -> Iterator[tuple[ast.AST, str]]:
-    """Every mutable node with its scope, in a fixed order (depth first, fields in order);
-    skipping docstrings, annotations, f-strings and raise statements."""
+def _walk(tree: ast.AST) -> Iterator[tuple[ast.AST, str, ast.AST]]:
+    """Every mutable node with its scope and its innermost enclosing statement, in a fixed order
+    (depth first, fields in order); skipping docstrings, annotations, f-strings and raise statements."""
 
-    def visit(node: ast.AST, parent: ast.AST | None, scope: tuple[str, ...]) -> Iterator[tuple[ast.AST, str]]:
+    def visit(node: ast.AST, parent: ast.AST | None, scope: tuple[str, ...],
+              statement: ast.AST) -> Iterator[tuple[ast.AST, str, ast.AST]]:
         if _is_docstring(node, parent) or isinstance(node, ast.JoinedStr | ast.Raise):
             return
-        yield node, ".".join(scope) or "<module>"
+        if isinstance(node, ast.stmt):
+            statement = node
+        yield node, ".".join(scope) or "<module>", statement
         inner = (*scope, node.name) if isinstance(node, ast.FunctionDef | ast.ClassDef | ast.AsyncFunctionDef) \
             else scope
         for field, value in ast.iter_fields(node):
@@ -169,23 +180,24 @@ def _walk(tree: ast.AST) -> Iterator[tuple[ast.AST, str]]:
             children = value if isinstance(value, list) else [value]
             for child in children:
                 if isinstance(child, ast.AST):
-                    yield from visit(child, node, inner)
+                    yield from visit(child, node, inner, statement)
 
-    yield from visit(tree, None, ())
+    yield from visit(tree, None, (), tree)
 
 
 def find_mutants(module_file: Path, source: str) -> list[Mutant]:
     tree = ast.parse(source)
     mutants: list[Mutant] = []
     seen: dict[tuple[str, str, str, str], int] = {}
-    for node_index, (node, scope) in enumerate(_walk(tree)):
+    for node_index, (node, scope, statement) in enumerate(_walk(tree)):
         for variant_index, (description, mutate) in enumerate(_variants(node)):
             before = ast.unparse(node)
             after = ast.unparse(mutate(node))
             identity = (scope, description, before, after)
             seen[identity] = seen.get(identity, 0) + 1
+            lines = (getattr(statement, "lineno", 0), getattr(statement, "end_lineno", 0) or 0)
             mutants.append(Mutant(module_file.name, node_index, variant_index, scope,
-                                  getattr(node, "lineno", 0), description, before, after, seen[identity]))
+                                  getattr(node, "lineno", 0), description, before, after, seen[identity], lines))
     return mutants
 
 
@@ -193,7 +205,7 @@ def mutated_code(module_file: Path, source: str, mutant: Mutant) -> CodeType:
     """The module's code with one mutant in it, compiled from the ``source`` it was found in
     (so that a file edited during a run cannot shift the mutants)."""
     tree = ast.parse(source)
-    for node_index, (node, _scope) in enumerate(_walk(tree)):
+    for node_index, (node, _scope, _statement) in enumerate(_walk(tree)):
         if node_index == mutant.node_index:
             replacement = _variants(node)[mutant.variant_index][1](node)
             _replace(tree, node, replacement)
@@ -249,7 +261,8 @@ def tests_for(module: str, core_tests: Sequence[Path]) -> list[str]:
     return [str(t) for t in direct + [t for t in core_tests if t not in direct]]
 
 
-def _child_run(tests: Sequence[str], finder: _MutantFinder | None, log_fd: int) -> int:
+def _child_run(tests: Sequence[str], finder: _MutantFinder | None, log_fd: int,
+               coverage_file: Path | None = None, coverage_source: Path = PACKAGE_DIR) -> int:
     os.dup2(log_fd, 1)
     os.dup2(log_fd, 2)
     sys.stdout = io.TextIOWrapper(os.fdopen(1, "wb", buffering=0), write_through=True)
@@ -261,14 +274,44 @@ def _child_run(tests: Sequence[str], finder: _MutantFinder | None, log_fd: int) 
 
     settings.register_profile("mutation", database=None, derandomize=True, deadline=None)
     settings.load_profile("mutation")
-    return int(pytest.main(["-x", "-q", "--no-header", "-p", "no:cacheprovider", "-o", "addopts=",
-                            "--rootdir", str(ROOT), *tests]))
+    args = ["-x", "-q", "--no-header", "-p", "no:cacheprovider", "-o", "addopts=", "--rootdir", str(ROOT), *tests]
+    if coverage_file is None:
+        return int(pytest.main(args))
+    import coverage
+
+    cov = coverage.Coverage(data_file=str(coverage_file), source=[str(coverage_source)], config_file=False)
+    order: list[str] = []
+
+    class EachTestItsContext:
+        """Lines run by a test (its setup, call and teardown) are recorded under its id (its file's
+        absolute path and its node id's test part);
+        lines run outside any test (imports, collection) under the empty context."""
+
+        @pytest.hookimpl(wrapper=True)
+        def pytest_runtest_protocol(self, item: pytest.Item, nextitem: pytest.Item | None) -> object:
+            test_id = f"{item.path}::{item.nodeid.split('::', 1)[1]}"  # runnable from anywhere
+            order.append(test_id)
+            cov.switch_context(test_id)
+            try:
+                return (yield)
+            finally:
+                cov.switch_context("")
+
+    cov.start()
+    try:
+        return int(pytest.main(args, plugins=[EachTestItsContext()]))
+    finally:
+        cov.stop()
+        cov.save()
+        coverage_file.with_suffix(".order").write_text("\n".join(order))
 
 
-def run_once(tests: Sequence[str], finder: _MutantFinder | None, timeout_s: float) -> tuple[str, float, str]:
+def run_once(tests: Sequence[str], finder: _MutantFinder | None, timeout_s: float,
+             coverage_file: Path | None = None, coverage_source: Path = PACKAGE_DIR) -> tuple[str, float, str]:
     """Fork, run the tests (with the mutant in place when given); ``(outcome, seconds, log)``.
     Outcome: "survived" (the tests pass), "killed", "timeout", or "error" (pytest found no test
-    or could not start)."""
+    or could not start). With ``coverage_file``, also record which test runs which line of the core
+    there (see :class:`Reach`)."""
     read_fd, write_fd = os.pipe()
     started = time.monotonic()
     pid = os.fork()
@@ -276,7 +319,7 @@ def run_once(tests: Sequence[str], finder: _MutantFinder | None, timeout_s: floa
         os.close(read_fd)
         code = 3
         try:
-            code = _child_run(tests, finder, write_fd)
+            code = _child_run(tests, finder, write_fd, coverage_file, coverage_source)
         finally:
             os._exit(code)
     os.close(write_fd)
@@ -309,6 +352,49 @@ def run_once(tests: Sequence[str], finder: _MutantFinder | None, timeout_s: floa
     if status in (1, 2, 3) or status < 0:  # failed, collection error (a broken module), crash, signal
         return "killed", seconds, log
     return "error", seconds, log
+
+
+# --- which tests can reach a mutant --------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Reach:
+    """Which tests ran each line of the core, from one unmutated run under coverage.
+
+    A test that never runs a mutant's statement runs exactly as without the mutant, so only the
+    tests that ran it need to run: a mutant they kill is killed. The converse is not certain (a
+    statement run once for many tests, as a module-scoped fixture or a module imported inside a
+    test, is recorded for the first of them only), so a mutant that survives them is run again
+    on every test before it is called a survivor. A statement also run outside any test (at
+    import) is run on every test at once."""
+
+    lines: dict[str, dict[int, frozenset[str]]]  # module file name -> line -> node ids
+    order: dict[str, int]  # node id -> its place in the unmutated run
+
+    @classmethod
+    def read(cls, coverage_file: Path) -> Reach:
+        from coverage import CoverageData
+
+        data = CoverageData(basename=str(coverage_file))
+        data.read()
+        lines: dict[str, dict[int, frozenset[str]]] = {}
+        for measured in data.measured_files():
+            by_line = data.contexts_by_lineno(measured)
+            lines[Path(measured).name] = {line: frozenset(ids) for line, ids in by_line.items()}
+        ran = coverage_file.with_suffix(".order").read_text().splitlines()
+        return cls(lines, {node_id: index for index, node_id in enumerate(ran)})
+
+    def tests_for(self, mutant: Mutant) -> list[str] | None:
+        """The node ids of the tests that ran the mutant's statement, in their order; None where a
+        line of it also ran outside any test (then every test must run)."""
+        by_line = self.lines.get(mutant.module, {})
+        first, last = mutant.statement_lines
+        ids: set[str] = set()
+        for line in range(first, last + 1):
+            ids |= by_line.get(line, frozenset())
+        if "" in ids:
+            return None
+        return sorted(ids, key=lambda node_id: self.order.get(node_id, len(self.order)))
 
 
 # --- equivalents and the report ------------------------------------------------------------------
@@ -372,15 +458,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     import pytest  # noqa: F401
 
     core_tests = core_test_files()
-    outcome, baseline_s, log = run_once([str(t) for t in core_tests], None, 600.0)
-    if outcome != "survived":
-        print(log)
-        print("the core's tests fail without any mutant: fix them first")
-        return 2
+    with tempfile.TemporaryDirectory(prefix="neurotrack-mutation-") as scratch:
+        coverage_file = Path(scratch) / "coverage"
+        outcome, baseline_s, log = run_once([str(t) for t in core_tests], None, 600.0, coverage_file)
+        if outcome != "survived":
+            print(log)
+            print("the core's tests fail without any mutant: fix them first")
+            return 2
+        reach = Reach.read(coverage_file)
     timeout_s = TIMEOUT_FACTOR * baseline_s + TIMEOUT_MARGIN_S
     total = sum(len(m) for m in plan.values())
-    print(f"{total} mutants over {len(files)} modules; tests: {len(core_tests)} files "
-          f"({baseline_s:.1f} s unmutated, timeout {timeout_s:.0f} s)", flush=True)
+    print(f"{total} mutants over {len(files)} modules; tests: {len(core_tests)} files, {len(reach.order)} tests "
+          f"({baseline_s:.1f} s unmutated under coverage, timeout {timeout_s:.0f} s)", flush=True)
+    selected_runs = confirming_runs = 0
 
     run_started = time.monotonic()
     rows: list[tuple[str, int, int, int, int, float | None]] = []
@@ -394,7 +484,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         for m in mutants:
             key = m.key()
             finder = _MutantFinder(fullname, f, mutated_code(f, sources[f], m))
-            result, _seconds, log = run_once(tests, finder, timeout_s)
+            reaching = reach.tests_for(m)
+            result = "survived"
+            if reaching:  # first only the tests that ran the mutant's statement
+                selected_runs += 1
+                result, _seconds, log = run_once(reaching, finder, timeout_s)
+                if result == "error":
+                    print(f"  note: the tests reaching {key} could not run alone; running them all")
+                    result = "survived"
+            # Reached at import, by no test, or survived those that reach it: all tests (but a listed
+            # equivalent that survived the tests reaching it does not count either way).
+            if result == "survived" and (reaching is None or key not in equivalents):
+                confirming_runs += bool(reaching)
+                result, _seconds, log = run_once(tests, finder, timeout_s)
             if result == "error":
                 print(log)
                 raise SystemExit(f"pytest could not run for {key}")
@@ -430,7 +532,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if all_scored:
         print(f"| all | {sum(r[1] for r in rows)} | {all_killed} | {sum(r[3] for r in rows)} | "
               f"{sum(r[4] for r in rows)} | {100.0 * all_killed / all_scored:.1f} % |")
-    print(f"({time.monotonic() - run_started:.0f} s)")
+    print(f"({time.monotonic() - run_started:.0f} s; {selected_runs} mutants first run on the tests that reach "
+          f"their statement, {confirming_runs} of them then on every test)")
     if surviving:
         print("\nsurviving mutants:")
         for m in surviving:

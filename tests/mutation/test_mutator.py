@@ -128,3 +128,33 @@ def test_a_list_entry_without_a_reason_is_refused(tmp_path: Path) -> None:
     bad.write_text('[[equivalent]]\nkey = "metrics.py::x::a => b"\nwhy = " "\n')
     with pytest.raises(ValueError, match="needs a key and a why"):
         mutate.load_equivalents(bad)
+
+
+def test_a_mutant_runs_first_on_the_tests_that_reach_its_statement(tmp_path: Path) -> None:
+    pytest.importorskip("coverage")
+    package = tmp_path / "src"
+    package.mkdir()
+    module = package / "nt_mut_reach.py"
+    module.write_text("SCALE = 5\n\n\ndef double(x):\n    return x * SCALE\n\n\ndef halve(x):\n"
+                      "    if x > 0:\n        return x / 2\n    return 0.0\n")
+    test_file = tmp_path / "test_nt_mut_reach.py"
+    test_file.write_text("import pytest\nfrom nt_mut_reach import double, halve\n\n\n"
+                         "def test_double():\n    assert double(3) == 15\n\n\n"
+                         "@pytest.mark.parametrize('x', [4.0, -1.0])\ndef test_halve(x):\n"
+                         "    assert halve(x) == max(x, 0.0) / 2\n")
+    sys.path.insert(0, str(package))
+    try:
+        coverage_file = tmp_path / "coverage"
+        outcome, _, log = mutate.run_once([str(test_file)], None, 60.0, coverage_file, package)
+        assert outcome == "survived", log
+        reach = mutate.Reach.read(coverage_file)
+        by_after = {m.after: m for m in mutate.find_mutants(module, module.read_text())}
+        node = str(test_file)
+        assert reach.tests_for(by_after["x / SCALE"]) == [f"{node}::test_double"]
+        # The `if` statement's lines hold its body: both cases of halve reach it, in their order.
+        assert reach.tests_for(by_after["x <= 0"]) == [f"{node}::test_halve[4.0]", f"{node}::test_halve[-1.0]"]
+        assert reach.tests_for(by_after["x * 2"]) == [f"{node}::test_halve[4.0]"]  # x / 2, only for x > 0
+        assert reach.tests_for(by_after["6"]) is None  # SCALE = 5 runs at import: every test must run
+    finally:
+        sys.path.remove(str(package))
+        sys.modules.pop("nt_mut_reach", None)
