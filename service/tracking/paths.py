@@ -305,7 +305,8 @@ class TimeWarp:
         if tau <= 0.0:
             return t - stop_term
         k = 1.0 / tau2 - 1.0 / tau
-        cross = math.exp(-T / tau2) * ((math.exp(k * t) - 1.0) / k if abs(k) > 1e-12 else t)
+        # (exp(k t) - 1) / k, through expm1: exact for a tiny k too (tau and tau2 nearly equal)
+        cross = math.exp(-T / tau2) * (math.expm1(k * t) / k if k != 0.0 else t)
         return t - start_term - stop_term + cross
 
     def rates(self, t_s: float) -> tuple[float, float]:

@@ -118,7 +118,10 @@ def _integral(rate: TimeWarp, t: float, n: int = 2000) -> float:
 
 
 @pytest.mark.parametrize(("tau", "tau2", "T"), [(0.5, 0.7, 6.0), (0.6, 0.6, 5.0), (0.5, 0.0, 4.0),
-                                                (0.0, 0.0, 4.0), (0.5, 0.7, None), (0.0, 0.9, 3.0)])
+                                                (0.0, 0.0, 4.0), (0.5, 0.7, None), (0.0, 0.9, 3.0),
+                                                # k = 1/tau2 - 1/tau = 1 exactly; and a k of about 1e-11, where
+                                                # (exp(k t) - 1) / k is mostly rounding and expm1 is not
+                                                (1.0, 0.5, 3.0), (1.0, 1.0 + 1e-11, 3.0)])
 def test_time_warp_u_is_the_integral_of_its_rate_from_zero(tau: float, tau2: float, T: float | None) -> None:
     """u(0) = 0 and u(t) = the integral of du/dt: a constant or a rate mistaken in the closed
     form shows here even where the derivatives agree (tau = tau2 takes the k = 0 branch)."""
