@@ -95,7 +95,8 @@ class Polyline:
             distance_sq = dx * dx + dy * dy
             if distance_sq < best_sq:
                 best_sq, best_index, best_along, best_dx, best_dy = distance_sq, index, along, dx, dy
-        assert best_index >= 0
+        if best_index < 0:  # every distance NaN: the point itself is not finite
+            require_finite("project", "x y", x_m, y_m)
         _, _, ux, uy, length, start = segments[best_index]
         # At an inner vertex the side is taken across the mean of the two legs' directions
         # (either leg alone calls a point straight past the corner neither side).

@@ -12,6 +12,7 @@ import math
 import pytest
 
 from service.tracking.geometry import PathTracker, Polyline, Projection
+from service.tracking.types import NonFiniteInputError
 
 #: North 2 m, then east 2 m: one right turn of 90 degrees at (2, 0), arc length 2 there.
 ELL = [(0.0, 0.0), (2.0, 0.0), (2.0, 2.0)]
@@ -271,3 +272,12 @@ def test_corner_overshoot_names_the_corner_it_is_near() -> None:
     assert tracker.corner_overshoot_m(Projection(6.2, -0.4, 2, 0.0)) == (1, pytest.approx(0.4))
     assert tracker.corner_overshoot_m(Projection(8.1, -0.25, 3, 0.0)) == (2, pytest.approx(0.25))
     assert tracker.corner_overshoot_m(Projection(5.0, -0.4, 1, 0.0)) is None
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_a_point_that_is_not_finite_has_no_closest_point(bad: float) -> None:
+    line = Polyline([(0.0, 0.0), (1.0, 0.0), (1.0, 1.0)])
+    with pytest.raises(NonFiniteInputError, match=r"project: non-finite input x="):
+        line.project(bad, 0.5)
+    with pytest.raises(NonFiniteInputError, match=r"project: non-finite input y="):
+        line.project(0.5, bad)
