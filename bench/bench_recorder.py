@@ -14,6 +14,13 @@
    cycles later than 1 ms, the on/off ratios, and the process CPU time (which
    a busy machine disturbs far less than it disturbs wake-up times).
 
+3. The writer thread's CPU per control cycle: a 100 Hz daemon's records of one cycle (a step, the
+   wheel command and feedback, two CAN frames each way on the raw tap), taken twenty cycles at a
+   time as the thread takes them, encoded and written on this thread (``time.thread_time``, which a
+   busy machine disturbs little), through the project's MCAP writer
+   (:class:`service.recording.message_writer.MessageWriter`) and, as the baseline, ``mcap``'s own
+   ``Writer``; the median of three interleaved runs each.
+
 Prints figures, asserts nothing: the machine is shared, read the numbers with that in mind.
 """
 
@@ -29,6 +36,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from service.recording import run_files, writer_thread
 from service.recording.recorder import Compression, Recorder
 from service.tracking.telemetry import TrackerStep
 from service.tracking.types import Pose2D, WheelFeedback, WheelSpeeds
@@ -63,6 +71,78 @@ def throughput(directory: Path, compression: Compression, steps: int) -> None:
     print(f"  {compression:>5}: {stats.messages_written / (done - start):9.0f} messages/s "
           f"({steps / (done - start):7.0f} steps/s), caller {1e6 * (enqueued - start) / steps:5.1f} us/step, "
           f"{size / steps:6.1f} bytes/step on disk, dropped {stats.messages_dropped}")
+
+
+def cycle_records(k: int) -> list[writer_thread.Item]:
+    """What a 100 Hz CAN daemon queues for the writer in one cycle, as queue items."""
+    t = 1000.0 + k * PERIOD_S
+    now_ns = time.time_ns()
+    items: list[writer_thread.Item] = [
+        (writer_thread.KIND_STEP, "/tracker/step", make_step(k), now_ns, 4),
+        (writer_thread.KIND_MESSAGE, "/wheels/command", {"t_monotonic_s": t, "state": "tracking", "v_mps": 0.31234,
+                                                          "w_radps": 0.21234, "left_radps": 2.51234,
+                                                          "right_radps": 3.51234}, now_ns, 1),
+        (writer_thread.KIND_MESSAGE, "/wheels/feedback", {
+            "measured_monotonic_s": t, "speeds": {"left_radps": 2.4123, "right_radps": 3.6123},
+            "left_pos_rad": 1.0 + t, "right_pos_rad": 2.0 + t}, now_ns, 1),
+    ]
+    for side in (0, 1):
+        items.append((writer_thread.KIND_MESSAGE, "/can/rx", {
+            "t_monotonic_s": t, "lag_s": 0.000123, "arbitration_id": side << 5 | 0x09, "dlc": 8,
+            "data_hex": "0000803f0000803f", "is_error_frame": False, "is_remote_frame": False, "node_id": side,
+            "name": "Get_Encoder_Estimates", "signals": {"Pos_Estimate": 1.2345 + t, "Vel_Estimate": -0.51234}},
+            now_ns, 1))
+        items.append((writer_thread.KIND_MESSAGE, "/can/tx", {
+            "t_monotonic_s": t, "arbitration_id": side << 5 | 0x0D, "dlc": 8, "data_hex": "0000803f00000000",
+            "is_error_frame": False, "is_remote_frame": False, "node_id": side, "name": "Set_Input_Vel",
+            "signals": {"Input_Vel": 0.81234, "Input_Torque_FF": 0.0}}, now_ns, 1))
+    return items
+
+
+def writer_cpu_per_cycle(directory: Path, cycles: int) -> float:
+    """Seconds of this thread's CPU per cycle's records, taken and written as the writer thread does."""
+    recorder = Recorder(directory, recover_on_start=False)
+    recorder.open()
+    writer = recorder._writer  # the writer thread is stopped at once; its work is done on this thread
+    writer.stop()
+    writer.join()
+    opened = recorder._run_files.open(1)
+    prepared = [cycle_records(k) for k in range(cycles)]
+    yields = writer_thread.time.sleep
+    writer_thread.time.sleep = lambda _s: None  # type: ignore[assignment]  # no GIL to hand over here
+    try:
+        start = time.thread_time()
+        for look in range(0, cycles, 20):
+            for records in prepared[look:look + 20]:
+                writer.queue.extend(records)
+            while writer.queue:
+                writer._take_batch(opened, None)
+        opened.flush()
+        spent = time.thread_time() - start
+    finally:
+        writer_thread.time.sleep = yields  # type: ignore[assignment]
+    opened.finish()
+    return spent / cycles
+
+
+def writer_figures(directory: Path, cycles: int = 3000) -> None:
+    from mcap.writer import Writer
+
+    print(f"writer thread CPU per 100 Hz control cycle's records ({cycles} cycles, 20 per look, median of 3):")
+    runs: dict[str, list[float]] = {"mcap Writer": [], "MessageWriter": []}
+    ours = run_files.MessageWriter
+    for i in range(3):
+        for name in runs:
+            run_files.MessageWriter = Writer if name == "mcap Writer" else ours  # type: ignore[misc]
+            try:
+                runs[name].append(writer_cpu_per_cycle(directory / f"writer-{name.replace(' ', '')}-{i}", cycles))
+            finally:
+                run_files.MessageWriter = ours  # type: ignore[misc]
+    base = statistics.median(runs["mcap Writer"])
+    for name, values in runs.items():
+        value = statistics.median(values)
+        print(f"  {name:>13}: {1e6 * value:6.1f} us per cycle ({100 * value / PERIOD_S:.2f} % of a core at 100 Hz), "
+              f"{value / base:4.2f}x of mcap's Writer")
 
 
 def _percentile(values: list[float], q: float) -> float:
@@ -126,6 +206,7 @@ def main() -> int:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-recorder-") as tmp:
         directory = Path(tmp)
+        writer_figures(directory)
         print(f"throughput ({args.steps} steps = {4 * args.steps} messages, until close() returns):")
         for compression in ("zstd", "lz4", "none"):
             throughput(directory, compression, args.steps)
