@@ -740,8 +740,42 @@ async def rx_driver(rate_hz: float, seconds: float, tap: Any = None) -> RxFigure
     return RxFigures(rate_hz, sender.sent, len(lags), sender.sent / max(sender.elapsed_s, 1e-9), lags)
 
 
+def codec_figures(frames: int = 20000) -> None:
+    """The codec's cost per frame: the layouts compiled from the DBC, beside cantools (the baseline)."""
+    import struct
+
+    from drivers.odrive import CanSimpleCodec
+    from service.config import CONFIG_DIR
+
+    codec = CanSimpleCodec.load(CONFIG_DIR / "odrive_cansimple.dbc")
+    payloads = [bytearray(struct.pack("<ff", 0.001 * i, -0.5 + 1e-4 * i)) for i in range(frames)]
+    message = codec.message(CMD_SET_INPUT_VEL)
+    rows = []
+    for name, work in (
+        ("decode, cantools", lambda: [codec.decode_with_cantools(CMD_ENCODER_ESTIMATES, p) for p in payloads]),
+        ("decode, layout", lambda: [codec.decode(CMD_ENCODER_ESTIMATES, p) for p in payloads]),
+        ("encode, cantools", lambda: [
+            can.Message(arbitration_id=LEFT_NODE << 5 | CMD_SET_INPUT_VEL, is_extended_id=False, data=message.encode(
+                {"Input_Vel": 0.001 * i, "Input_Torque_FF": 0.0}, scaling=True, strict=True)) for i in range(frames)]),
+        ("encode, layout", lambda: [codec.encode(LEFT_NODE, CMD_SET_INPUT_VEL, {"Input_Vel": 0.001 * i,
+                                                                                 "Input_Torque_FF": 0.0})
+                                    for i in range(frames)]),
+    ):
+        best = math.inf
+        for _ in range(3):
+            start = time.thread_time()
+            work()
+            best = min(best, (time.thread_time() - start) / frames)
+        rows.append((name, best))
+    print("   the codec per frame (Get_Encoder_Estimates in, Set_Input_Vel out; best of 3, thread CPU; both encodes "
+          "include making the can.Message):")
+    for i, (name, value) in enumerate(rows):
+        print(f"   {name:<17} {1e6 * value:6.2f} us  {ratio(value, rows[i - i % 2][1])} of cantools")
+
+
 def stage_rx(seconds: float) -> None:
     print("\n== CAN receive throughput: encoder estimates in, lag = frame timestamp to handling ==")
+    codec_figures()
     print("   (sender, receive thread and event loop share this process and its GIL: the virtual bus is "
           "in-process; median of 3 runs by lag p99)")
     print(f"   {'rate/s':>8} {'path':>8} {'sent/s':>9} {'handled':>9} {'lag p50':>11} {'lag p99':>11} "

@@ -84,14 +84,16 @@ class StructLayout:
     ranges: tuple[tuple[float, float], ...]
     #: Some signal is a float (only then can a decoded value be non-finite).
     has_float: bool
+    #: Every signal has an identity conversion (its value is the raw number).
+    identity: bool
 
     #: The DBC's order of the signals where it is not ``names``' (the decoded dict keeps the DBC's order).
     dbc_order: tuple[str, ...] | None
 
     def decode(self, data: Any) -> dict[str, float]:
         raws = self.unpack(data)
-        if not any(self.scalings):
-            decoded = {name: float(raw) for name, raw in zip(self.names, raws, strict=True)}
+        if self.identity:
+            decoded = dict(zip(self.names, map(float, raws), strict=True))
         else:
             decoded = {name: float(raw if scaling is None else raw * scaling[0] + scaling[1])
                        for name, raw, scaling in zip(self.names, raws, self.scalings, strict=True)}
@@ -151,6 +153,7 @@ def compile_layout(message: Any) -> StructLayout | None:
     return StructLayout(names=tuple(str(signal.name) for signal in signals), scalings=tuple(scalings),
                         unpack=layout.unpack, pack=layout.pack, encodable=encodable, ranges=tuple(ranges),
                         has_float=any(signal.is_float for signal in signals),
+                        identity=not any(scalings),
                         dbc_order=None if signals == list(message.signals) else
                         tuple(str(signal.name) for signal in message.signals))
 
@@ -207,7 +210,7 @@ class CanSimpleCodec:
     def may_be_nonfinite(self, cmd_id: int) -> bool:
         """A decoded value of ``cmd_id`` can be NaN or infinite (it has a float or a scaled signal)."""
         layout = self._layouts.get(cmd_id)
-        return layout is None or layout.has_float or any(layout.scalings)
+        return layout is None or layout.has_float or not layout.identity
 
     def encode(self, node_id: int, cmd_id: int, signals: Mapping[str, float]) -> can.Message:
         layout = self._layouts.get(cmd_id)
