@@ -263,8 +263,7 @@ class OdriveWheels(Actuator):
         if link.bus_off:
             return Fault(f"CAN {link.channel}: controller is bus-off")
         opened = link.opened_monotonic_s
-        left, right = link.axes()  # one snapshot of each axis for every check below
-        axes = (("left", left), ("right", right))
+        axes = tuple((side, link.axis(side)) for side in SIDES)  # one snapshot of each axis for every check below
         for side, axis in axes:
             if axis.heartbeat_monotonic_s is None:
                 if opened is not None and now - opened > link.heartbeat_timeout_s:
