@@ -2,6 +2,12 @@
 
     python bench/bench_daemon.py [--seconds 15] [--only cpu,rx,latency,loop]
 
+Where the CPU goes: ``NEUROTRACK_BENCH_PROFILE=/tmp/daemon.prof python bench/bench_daemon.py --child
+can-daemon 100 1 10 cpu`` runs one CAN child (100 Hz, recording on, 10 s) with a cProfile of the event
+loop's thread on its CPU-time clock over the measurement window, writes it to that file (``pstats``) and
+prints the top functions and the profiled CPU per cycle to stderr. The profiler makes every call
+dearer (about 3x here): read the shares, not the absolute figures.
+
 Every figure is printed beside a baseline measured in the same run, and as a
 ratio to it; nothing is asserted (the machine is shared: read the figures
 with the load in mind; the script prints the load average it started with).
