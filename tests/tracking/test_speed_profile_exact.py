@@ -22,6 +22,7 @@ from service.tracking.speed_profile import (
     corner_fit,
     corner_piece,
     corner_speed_mps,
+    influence_m,
     integrate_corner,
     lead_factor,
     planned_speed_mps,
@@ -500,3 +501,23 @@ def test_at_a_slow_pieces_end_the_next_piece_rules_without_an_acceleration_limit
     assert planned_speed_mps(1.999, pieces, [0.3, 1.0], 12.0, free) == 0.3
     with pytest.raises(ValueError, match="zip"):
         planned_speed_mps(1.0, pieces, [0.3], 12.0, free)
+
+
+def test_a_pieces_influence_is_the_lagged_braking_distance_from_the_top_speed() -> None:
+    # Top speed 1, 0.5 m/s^2, a 0.1 s lag: from 1 down to 0.4 takes 0.6 * 0.1 + (1 - 0.16) / 1 = 0.9 m.
+    assert influence_m(0.4, LIMITS) == pytest.approx(0.06 + 0.84, rel=1e-12)
+    assert influence_m(0.4, limits(max_accel_mps2=INF)) == pytest.approx(0.06, rel=1e-12)  # the lag's part only
+    # A cap above the top speed has no excess to brake off: the lag adds nothing, the rest is negative.
+    assert influence_m(1.5, LIMITS) == pytest.approx((1.0 - 2.25) / 1.0, rel=1e-12)
+    assert influence_m(1.0, LIMITS) == 0.0
+
+
+@pytest.mark.parametrize("cap", [0.0, 0.2, 0.55, 0.9])
+@pytest.mark.parametrize("profile", [LIMITS, limits(actuator_lag_s=0.0),
+                                     limits(actuator_lag_s=0.4, max_accel_mps2=2.0)])
+def test_from_a_pieces_influence_on_its_braking_curve_is_at_the_top_speed(cap: float, profile: ProfileLimits) -> None:
+    """planned_speed looks only at the pieces within their influence: exactly where a piece stops mattering."""
+    reach = influence_m(cap, profile)
+    v_max, a, lag = profile.max_speed_mps, profile.max_accel_mps2, profile.actuator_lag_s
+    assert braking_speed_mps(reach, cap, a, lag) == pytest.approx(v_max, rel=1e-12)
+    assert braking_speed_mps(0.99 * reach, cap, a, lag) < v_max
