@@ -95,8 +95,10 @@ class Polyline:
             distance_sq = dx * dx + dy * dy
             if distance_sq < best_sq:
                 best_sq, best_index, best_along, best_dx, best_dy = distance_sq, index, along, dx, dy
-        if best_index < 0:  # every distance NaN: the point itself is not finite
+        if best_index < 0:  # no distance below infinity: a point not finite, or too far to square its distance
             require_finite("project", "x y", x_m, y_m)
+            raise ValueError(f"project: the point ({x_m:g}, {y_m:g}) is too far from the path to measure "
+                             "(its squared distance overflows)")
         _, _, ux, uy, length, start = segments[best_index]
         # At an inner vertex the side is taken across the mean of the two legs' directions
         # (either leg alone calls a point straight past the corner neither side).

@@ -281,3 +281,10 @@ def test_a_point_that_is_not_finite_has_no_closest_point(bad: float) -> None:
         line.project(bad, 0.5)
     with pytest.raises(NonFiniteInputError, match=r"project: non-finite input y="):
         line.project(0.5, bad)
+
+
+def test_a_finite_point_too_far_to_square_its_distance_is_refused_by_name() -> None:
+    line = Polyline([(0.0, 0.0), (1.0, 0.0), (1.0, 1.0)])
+    assert line.project(1e150, 0.0).distance_m == pytest.approx(-(1e150 - 1.0))  # squares to 1e300: fine
+    with pytest.raises(ValueError, match=r"project: the point \(1e\+200, 0\) is too far from the path"):
+        line.project(1e200, 0.0)
