@@ -18,7 +18,7 @@ from service.tracking.metrics import Metrics, tracking_metrics
 from service.tracking.paths import Reference
 from service.tracking.telemetry import TrackerStep
 from service.tracking.tracker import Tracker
-from service.tracking.types import Pose2D, WheelFeedback
+from service.tracking.types import Pose2D, WheelFeedback, WheelSpeeds
 from sim.plant import DiffDrivePlant, PlantParams
 
 #: The rover counts as stopped below these speeds.
@@ -51,11 +51,19 @@ class Scenario:
 class ScenarioResult:
     scenario: Scenario
     steps: list[TrackerStep]
-    feedback: list[WheelFeedback]
+    #: Per step, the plant's wheel speeds, wheel positions and the time: :attr:`feedback`'s makings.
+    wheel_states: list[tuple[WheelSpeeds, tuple[float, float], float]]
     true_poses: list[Pose2D]
     metrics: Metrics
     #: Why the run ended: "arrived", "duration" (the configured time ran out).
     ended_by: str
+
+    @property
+    def feedback(self) -> list[WheelFeedback]:
+        """The wheel feedback a driver would have reported at each step (made when asked: a
+        frozen record per step would cost the lock-step run a tenth of its time)."""
+        return [WheelFeedback(speeds, left_pos_rad, right_pos_rad, t_s)
+                for speeds, (left_pos_rad, right_pos_rad), t_s in self.wheel_states]
 
 
 def run_scenario(config: Scenario, on_step: Callable[[TrackerStep], None] | None = None) -> ScenarioResult:
@@ -70,7 +78,7 @@ def run_scenario(config: Scenario, on_step: Callable[[TrackerStep], None] | None
     odometry_pose = initial
     last_encoders = plant.measured_wheel_positions_rad()
     steps: list[TrackerStep] = []
-    feedback: list[WheelFeedback] = []
+    wheel_states: list[tuple[WheelSpeeds, tuple[float, float], float]] = []
     true_poses: list[Pose2D] = []
     n_steps = math.floor(config.duration_s / config.dt_s + 1e-9)
     ended_by = "duration"
@@ -87,8 +95,7 @@ def run_scenario(config: Scenario, on_step: Callable[[TrackerStep], None] | None
         step = tracker.step(t_s, measured, t_s)
         steps.append(step)
         true_poses.append(plant.pose)
-        left_pos_rad, right_pos_rad = plant.wheel_positions_rad
-        feedback.append(WheelFeedback(plant.wheel_speeds, left_pos_rad, right_pos_rad, t_s))
+        wheel_states.append((plant.wheel_speeds, plant.wheel_positions_rad, t_s))
         if on_step is not None:
             on_step(step)
         if step.finished and _arrived(step, measured, plant, goal, config.goal_tolerance_m):
@@ -96,7 +103,7 @@ def run_scenario(config: Scenario, on_step: Callable[[TrackerStep], None] | None
             break
         plant.set_command(step.wheels)
         plant.step(config.dt_s)
-    return ScenarioResult(config, steps, feedback, true_poses, tracking_metrics(steps), ended_by)
+    return ScenarioResult(config, steps, wheel_states, true_poses, tracking_metrics(steps), ended_by)
 
 
 def _arrived(step: TrackerStep, measured: Pose2D, plant: DiffDrivePlant, goal: Pose2D, tolerance_m: float) -> bool:

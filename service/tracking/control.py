@@ -44,11 +44,11 @@ def local_error(current: Pose2D, desired: Pose2D) -> LocalError:
     e_y = desired.y_m - current.y_m
     cos_c = math.cos(current.theta_rad)
     sin_c = math.sin(current.theta_rad)
-    return LocalError(
-        e_D=cos_c * e_x + sin_c * e_y,
-        e_L=-sin_c * e_x + cos_c * e_y,
-        e_theta=wrap_angle_rad(desired.theta_rad - current.theta_rad),
-    )
+    # (Positional: a class called with keywords costs several times as much in CPython, and this
+    # runs every step.)
+    return LocalError(cos_c * e_x + sin_c * e_y,  # e_D
+                      -sin_c * e_x + cos_c * e_y,  # e_L
+                      wrap_angle_rad(desired.theta_rad - current.theta_rad))  # e_theta
 
 
 # --- (6)-(7): desired velocities of a trajectory ----------------------------------
@@ -183,7 +183,7 @@ def backstepping(e: LocalError, v_d: float, w_d: float, k: BacksteppingGains) ->
     ``v_c = c1 e_D + v_d cos e_theta``, ``w_c = w_d + c2 v_d e_L + c3 v_d sin e_theta``."""
     v_c = k.c1 * e.e_D + v_d * math.cos(e.e_theta)
     w_c = w_d + k.c2 * v_d * e.e_L + k.c3 * v_d * math.sin(e.e_theta)
-    return ControlOutput(v_c=v_c, w_c=w_c)
+    return ControlOutput(v_c, w_c)
 
 
 @dataclass(frozen=True, slots=True)
@@ -198,7 +198,7 @@ def neurodynamic(e: LocalError, v_d: float, w_d: float, v_s: float, k: Neurodyna
     ``w_c = w_d + k2 v_d e_L + k3 v_d sin e_theta``; ``v_s`` from (16)."""
     v_c = v_s + v_d * math.cos(e.e_theta)
     w_c = w_d + k.k2 * v_d * e.e_L + k.k3 * v_d * math.sin(e.e_theta)
-    return ControlOutput(v_c=v_c, w_c=w_c, v_s=v_s)
+    return ControlOutput(v_c, w_c, v_s)
 
 
 def discrete_path(e: LocalError, v_r: float, w_d: float, v_s: float, beta: float,
@@ -212,7 +212,7 @@ def discrete_path(e: LocalError, v_r: float, w_d: float, v_s: float, beta: float
     """
     v_c = v_s + v_r * math.cos(beta)
     w_c = w_d + k.k2 * v_r * e.e_L + k.k3 * v_r * math.sin(beta)
-    return ControlOutput(v_c=v_c, w_c=w_c, v_s=v_s, beta=beta)
+    return ControlOutput(v_c, w_c, v_s, beta)
 
 
 class BacksteppingController:

@@ -25,14 +25,14 @@ def wheel_speeds_from_twist(v_mps: float, w_radps: float, R_m: float, D_w_m: flo
     ``ω_R = (v - D_w w/2)/R``. Positive wheel speeds drive the rover forward.
     """
     half_track_w = 0.5 * D_w_m * w_radps
-    return WheelSpeeds(left_radps=(v_mps + half_track_w) / R_m, right_radps=(v_mps - half_track_w) / R_m)
+    return WheelSpeeds((v_mps + half_track_w) / R_m, (v_mps - half_track_w) / R_m)  # (left, right; positional: cheaper)
 
 
 def twist_from_wheel_speeds(wheels: WheelSpeeds, R_m: float, D_w_m: float) -> Twist2D:
     """The inverse of (25)-(26), in the NED sense of ``w`` (clockwise positive)."""
     v_mps = 0.5 * R_m * (wheels.left_radps + wheels.right_radps)
     w_radps = R_m * (wheels.left_radps - wheels.right_radps) / D_w_m
-    return Twist2D(v_mps=v_mps, w_radps=w_radps)
+    return Twist2D(v_mps, w_radps)
 
 
 def integrate_arc(pose: Pose2D, v_mps: float, w_radps: float, dt_s: float) -> Pose2D:
@@ -48,11 +48,9 @@ def integrate_arc(pose: Pose2D, v_mps: float, w_radps: float, dt_s: float) -> Po
     chord_factor = 1.0 - half * half / 6.0 if abs(half) < _SMALL_DTHETA_RAD else math.sin(half) / half
     distance_m = v_mps * dt_s * chord_factor
     mean_heading_rad = pose.theta_rad + half
-    return Pose2D(
-        x_m=pose.x_m + distance_m * math.cos(mean_heading_rad),
-        y_m=pose.y_m + distance_m * math.sin(mean_heading_rad),
-        theta_rad=wrap_angle_rad(pose.theta_rad + dtheta_rad),
-    )
+    return Pose2D(pose.x_m + distance_m * math.cos(mean_heading_rad),  # (x, y, theta; positional: cheaper)
+                  pose.y_m + distance_m * math.sin(mean_heading_rad),
+                  wrap_angle_rad(pose.theta_rad + dtheta_rad))
 
 
 def odometry_update(pose: Pose2D, d_left_rad: float, d_right_rad: float, R_m: float, D_w_m: float) -> Pose2D:

@@ -105,7 +105,7 @@ def apply_limits(v_c: float, w_c: float, previous: Twist2D, dt_s: float, limits:
     limited, accel_acted = limit_acceleration(Twist2D(v_sat, w_sat), previous, dt_s, limits)
     if accel_acted:
         acted = (*acted, "max_accel")
-    return LimitedCommand(twist=limited, limited_by=acted)
+    return LimitedCommand(limited, acted)
 
 
 def ramp_down(previous: Twist2D, dt_s: float, limits: RoverLimits) -> Twist2D:

@@ -38,8 +38,10 @@ class Tracker:
         self.limits = limits
         self.last_command = Twist2D(0.0, 0.0)
         self._last_t_s: float | None = None
+        #: The controller when it is a baseline that follows the path's geometry itself.
+        self._follower: PathFollower | None = controller if isinstance(controller, PathFollower) else None
         lag_s = predictor_lag_of(reference) if predictor_lag_s is None else predictor_lag_s
-        if isinstance(controller, PathFollower):
+        if self._follower is not None:
             lag_s = 0.0
         self.predictor: PredictorParams | None = PredictorParams.of(lag_s) if lag_s > 0.0 else None
         if self.predictor is not None and isinstance(reference, PlannedWaypointPath):
@@ -71,8 +73,8 @@ class Tracker:
         control_pose = self._predicted(pose, dt_s) if self.predictor is not None else pose
         desired = self.reference.sample(t_s, control_pose)
         e = local_error(control_pose, desired.pose)
-        if isinstance(self.controller, PathFollower):
-            out = self.controller.follow(pose, self.last_command, dt_s)
+        if self._follower is not None:
+            out = self._follower.follow(pose, self.last_command, dt_s)
         else:
             out = self.controller.step(e, desired.v_d, desired.w_d, dt_s)
         cross_track_m = corner_outside_m = None
@@ -86,16 +88,17 @@ class Tracker:
                                          self.limits.wheel_radius_m, self.limits.track_width_m)
         self._last_t_s = t_s
         self.last_command = limited.twist
+        # The fields in their order (positional: a class called with 22 keywords costs several
+        # times as much in CPython, and this runs every step).
         return TrackerStep(
-            t_s=t_s, dt_s=dt_s, pose=pose, pose_measured_monotonic_s=pose_measured_monotonic_s,
-            desired=desired.pose, v_d_mps=desired.v_d, w_d_radps=desired.w_d,
-            e_D_m=e.e_D, e_L_m=e.e_L, e_theta_rad=e.e_theta,
-            v_s_mps=out.v_s, beta_rad=out.beta,
-            v_c_raw_mps=out.v_c, w_c_raw_radps=out.w_c,
-            v_c_mps=limited.twist.v_mps, w_c_radps=limited.twist.w_radps,
-            limited_by=limited.limited_by, wheels=wheels, finished=desired.finished,
-            controller=self.controller.name,
-            path_cross_track_m=cross_track_m, corner_outside_m=corner_outside_m,
+            t_s, dt_s, pose, pose_measured_monotonic_s,
+            desired.pose, desired.v_d, desired.w_d,  # desired, v_d_mps, w_d_radps
+            e.e_D, e.e_L, e.e_theta,  # e_D_m, e_L_m, e_theta_rad
+            out.v_s, out.beta,  # v_s_mps, beta_rad
+            out.v_c, out.w_c,  # v_c_raw_mps, w_c_raw_radps
+            limited.twist.v_mps, limited.twist.w_radps,  # v_c_mps, w_c_radps
+            limited.limited_by, wheels, desired.finished, self.controller.name,
+            cross_track_m, corner_outside_m,  # path_cross_track_m, corner_outside_m
         )
 
     def _predicted(self, pose: Pose2D, dt_s: float) -> Pose2D:
