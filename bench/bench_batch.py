@@ -25,7 +25,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse
+import bisect
 import dataclasses
+import itertools
+import math
 import time
 from pathlib import Path
 
@@ -43,16 +46,95 @@ from sim.scenario import Scenario, run_scenario
 WINDOW_S = 4.0
 
 
-def scalar_baseline() -> tuple[float, float]:
-    """(x real time, steps/s) of the scalar runner on paper-discrete, best of 5."""
-    best_s, steps, simulated = float("inf"), 0, 0.0
+def bare_paper_discrete(points: list[tuple[float, float]], v0_mps: float, tau_s: float, tau2_m: float,
+                        k2: float, k3: float, A: float, B: float, D: float, start: Pose2D, dt_s: float,
+                        duration_s: float, goal_tolerance_m: float) -> tuple[int, float, float, float]:
+    """The scalar runner's paper-discrete run as bare floats, no records, no checks: the desired
+    point along the polyline with section V's ramps, the robot's closest point on it, (3), the
+    neurons (29)-(30), (27)-(28), the ideal plant's exact arc, and the cross-track error against the
+    path with the per-step velocity change. A floor for what the runner's own work costs in Python.
+    Returns (steps, final x, final y, cross-track max)."""
+    segments = [(a[0], a[1], (b[0] - a[0]) / math.dist(a, b), (b[1] - a[1]) / math.dist(a, b), math.dist(a, b))
+                for a, b in itertools.pairwise(points)]
+    starts = [0.0]
+    for *_, length in segments[:-1]:
+        starts.append(starts[-1] + length)
+    headings = [math.atan2(uy, ux) for _, _, ux, uy, _ in segments]
+    total_m = math.fsum(length for *_, length in segments)
+    x, y, theta = start.x_m, start.y_m, start.theta_rad
+    s_d = s_robot = v_r = v_s = beta = e_D_held = e_theta_held = v_prev = w_prev = 0.0
+    robot_segment = 0
+    xt_max = sum_sq = max_dv = 0.0
+    n_steps = math.floor(duration_s / dt_s + 1e-9)
+    k = 0
+    for k in range(n_steps + 1):
+        t = k * dt_s
+        dt = 0.0 if k == 0 else dt_s
+        s_d = min(total_m, s_d + v_r * dt)
+        last = max(bisect.bisect_right(starts, s_d) - 1, robot_segment)
+        best_sq = math.inf
+        for i in range(robot_segment, last + 1):  # the robot's closest point, and its distance
+            ax, ay, ux, uy, length = segments[i]
+            along = min(max((x - ax) * ux + (y - ay) * uy, 0.0), length)
+            dx, dy = x - ax - along * ux, y - ay - along * uy
+            if dx * dx + dy * dy < best_sq:
+                best_sq, s_robot, robot_segment = dx * dx + dy * dy, starts[i] + along, i
+        if min(total_m - s_d, total_m - s_robot) < 0.01:
+            s_d = total_m
+        v_r = v0_mps * (1.0 - math.exp(-t / tau_s)) * (1.0 - math.exp(-(total_m - s_robot) / tau2_m))
+        i = max(bisect.bisect_right(starts, s_d) - 1, 0)
+        ax, ay, ux, uy, length = segments[i]
+        along = min(s_d - starts[i], length)
+        x_d, y_d, theta_d = ax + along * ux, ay + along * uy, headings[i]
+        cos_c, sin_c = math.cos(theta), math.sin(theta)  # (3)
+        e_D = cos_c * (x_d - x) + sin_c * (y_d - y)
+        e_L = -sin_c * (x_d - x) + cos_c * (y_d - y)
+        e_theta = (theta_d - theta + math.pi) % (2.0 * math.pi) - math.pi
+        for u in (e_D_held, e_theta_held):  # (29)-(30), exact over the step with the input held
+            excitation, inhibition = max(u, 0.0), max(-u, 0.0)
+            rate = A + excitation + inhibition
+            x_inf = (B * excitation - D * inhibition) / rate
+            if u is e_D_held:
+                v_s = x_inf + (v_s - x_inf) * math.exp(-rate * dt)
+            else:
+                beta = x_inf + (beta - x_inf) * math.exp(-rate * dt)
+        e_D_held, e_theta_held = e_D, e_theta
+        v_c = v_s + v_r * math.cos(beta)  # (27)
+        w_c = k2 * v_r * e_L + k3 * v_r * math.sin(beta)  # (28), w_d = 0 on a polyline
+        xt_max, sum_sq = max(xt_max, math.sqrt(best_sq)), sum_sq + best_sq
+        max_dv = max(max_dv, abs(v_c - v_prev))
+        # Arrived: the reference finished, near the goal, this command and the wheels' (the last one's) at rest.
+        if (s_d >= total_m and math.hypot(points[-1][0] - x, points[-1][1] - y) < goal_tolerance_m
+                and abs(v_c) < 1e-3 and abs(v_prev) < 1e-3 and abs(w_prev) < 1e-3):
+            break
+        v_prev, w_prev = v_c, w_c
+        half = 0.5 * w_c * dt_s  # the ideal plant: the exact arc of (2)
+        chord = 1.0 - half * half / 6.0 if abs(half) < 1e-6 else math.sin(half) / half
+        x, y = x + v_c * dt_s * chord * math.cos(theta + half), y + v_c * dt_s * chord * math.sin(theta + half)
+        theta = (theta + 2.0 * half + math.pi) % (2.0 * math.pi) - math.pi
+    return k + 1, x, y, xt_max
+
+
+def scalar_baseline() -> tuple[float, float, float]:
+    """(x real time, steps/s) of the scalar runner on paper-discrete, best of 5; and its time over
+    the bare-float loop's (:func:`bare_paper_discrete`), timed interleaved with it."""
+    best_s, bare_s, steps, simulated = float("inf"), float("inf"), 0, 0.0
+    points = load_waypoints(CONFIG_DIR / "paths" / "paper-discrete.yaml")
     for _ in range(5):
         scenario = shipped_scenario("paper-discrete")
         started = time.perf_counter()
         result = run_scenario(scenario)
         best_s = min(best_s, time.perf_counter() - started)
         steps, simulated = len(result.steps), result.steps[-1].t_s
-    return simulated / best_s, steps / best_s
+        started = time.perf_counter()
+        bare = bare_paper_discrete(points, 1.0, 0.5, 0.5, 2.0, 2.0, 10.0, 3.0, 3.0, scenario.initial_pose,
+                                   scenario.dt_s, scenario.duration_s, scenario.goal_tolerance_m)
+        bare_s = min(bare_s, time.perf_counter() - started)
+    rest = result.true_poses[-1]
+    print(f"bare-float loop of the same run: {bare[0]} steps (runner {steps}), ends "
+          f"{math.hypot(bare[1] - rest.x_m, bare[2] - rest.y_m):.1e} m from the runner's end, cross-track max "
+          f"{bare[3]:.4f} m (runner {result.metrics['path_cross_track_max_m']:.4f} m)")
+    return simulated / best_s, steps / best_s, best_s / bare_s
 
 
 def planned_demo() -> Scenario:
@@ -89,9 +171,10 @@ def main() -> None:
     parser.add_argument("--max-n", type=int, default=100_000, help="largest batch (default 100000)")
     args = parser.parse_args()
 
-    realtime, scalar_steps_per_s = scalar_baseline()
+    realtime, scalar_steps_per_s, over_bare = scalar_baseline()
     print(f"scalar runner, paper-discrete: {realtime:7.0f}x real time ({scalar_steps_per_s / 1e3:.1f} k steps/s), "
-          f"target >= 1000x: {'met' if realtime >= 1000 else f'missed by {1000 / realtime:.2f}x'}")
+          f"target >= 1000x: {'met' if realtime >= 1000 else f'missed by {1000 / realtime:.2f}x'}; "
+          f"{over_bare:.2f}x the bare-float loop's time (the bare loop: {realtime * over_bare:.0f}x real time)")
     print()
     sizes = [n for n in (1, 10, 100, 1_000, 10_000, 100_000) if n <= args.max_n]
     def paper_discrete() -> Scenario:
