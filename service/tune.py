@@ -57,6 +57,15 @@ STAGE2_CANDIDATES = 48
 #: Stage 1 runs this many candidates (or a tenth, if more) in full first: the 48th best of them
 #: bounds what a finalist can score, and the others stop once their cross-track alone is above it.
 FIRST_SAMPLE = 500
+#: The rest follow in rounds, each this many times the size of all before it (and the last takes
+#: what is left): each round's bound is the 48th best of every candidate run in full before it, so
+#: the bound tightens as the search goes and more of the later rounds stop early.
+ROUND_GROWTH = 3
+#: A corner tolerance with fewer candidates than this (the current config's own, when it is none of
+#: CORNER_TOLERANCES_M) runs in the lock step of the next larger one instead of one of its own: a lock
+#: step's cost per step is mostly fixed while it has few rows, and a larger tolerance's corner arcs,
+#: the wider, set the width of the corner searches anyway.
+SMALL_GROUP = 16
 OBJECTIVE = ("minimise the worst case, over the paths and the rover variations, of cross-track max + "
              "cross-track RMS against the path itself (a path that starts far off it counts for arrival and "
              "smoothness only); subject to: every run reaches its goal at rest, "
@@ -322,7 +331,7 @@ class TuneResult:
     elapsed_s: float
     stage1: dict[str, list[float]] = field(default_factory=dict)
     #: Of the candidates evaluated, those stopped part-way once their cross-track error alone
-    #: was worse than the 48th best of the first sample's (they could not be finalists).
+    #: was worse than the 48th best of those run in full before them (they could not be finalists).
     ruled_out_early: int = 0
 
 
@@ -336,11 +345,11 @@ def evaluate(rover: Rover, candidates: Candidates, paths: Sequence[TunePath], va
              all_at_once: bool = False, give_up_above_m: float = math.inf) -> tuple[Figures, bool, int]:
     """Every candidate on every path and variation; worst cases. One run per corner tolerance and
     path, the variations stacked as rows of it (each row its own plant); the runs of one corner
-    tolerance advance in one lock step (:func:`sim.batch.run_batches`), or all of them with
-    ``all_at_once``. ``references`` keeps the planned paths between calls (building one plans every
-    corner; the batch only reads it). A candidate stops, on every path of the lock step, once its
-    cross-track error against one path is above ``give_up_above_m`` (on the paths where it
-    counts). Returns the figures, whether every run
+    tolerance advance in one lock step (:func:`sim.batch.run_batches`; a tolerance with few
+    candidates in the next one's), or all of them with ``all_at_once``. ``references`` keeps the
+    planned paths between calls (building one plans every corner; the batch only reads it). A
+    candidate stops, on every path of the lock step, once its cross-track error against one path is
+    above ``give_up_above_m`` (on the paths where it counts). Returns the figures, whether every run
     finished (False when stopped: the tolerances done by then have their figures), and the
     candidate-steps simulated."""
     figures = Figures.empty(candidates.n)
@@ -372,8 +381,7 @@ def evaluate(rover: Rover, candidates: Candidates, paths: Sequence[TunePath], va
                            give_up_together=rows[stacked])
             runs.append((rows, run, path))
         groups.append(runs)
-    if all_at_once:
-        groups = [[run for group in groups for run in group]]
+    groups = [[run for group in groups for run in group]] if all_at_once else _with_small_ones_merged(groups)
     for group_runs in groups:
         if stop[0]:
             return figures, False, steps_total
@@ -394,6 +402,24 @@ def evaluate(rover: Rover, candidates: Candidates, paths: Sequence[TunePath], va
             steps_total += result.candidate_steps
         progress.finish_batch(sum(steps * n for steps, n in sizes))
     return figures, True, steps_total
+
+
+def _with_small_ones_merged(groups: list[list[tuple[Array, BatchRun, TunePath]]]
+                            ) -> list[list[tuple[Array, BatchRun, TunePath]]]:
+    """The runs of each corner tolerance (in increasing order), those of a tolerance with fewer than
+    :data:`SMALL_GROUP` candidates joined to the next one's lock step (to the last one's at the end)."""
+    merged: list[list[tuple[Array, BatchRun, TunePath]]] = []
+    carried: list[tuple[Array, BatchRun, TunePath]] = []
+    for group in groups:
+        carried += group
+        if group[0][0].size >= SMALL_GROUP:
+            merged.append(carried)
+            carried = []
+    if carried and merged:
+        merged[-1] += carried
+    elif carried:
+        merged.append(carried)
+    return merged
 
 
 def _rows_of(result: BatchResult, rows: slice) -> BatchResult:
@@ -439,20 +465,25 @@ def tune(config: DaemonConfig, config_name: str, paths: Sequence[TunePath], n_ca
         references: dict[tuple[int, float], WaypointPath] = {}
         # Stage 1: a first sample in full; its 48th best objective bounds every finalist's (the
         # objective is at least the cross-track max), so the others stop once above it: the
-        # finalists are the same as with every candidate run to its end.
+        # finalists are the same as with every candidate run to its end. The rest run in rounds,
+        # each bounded by the 48th best of all run in full before it (a tighter bound, as good
+        # candidates come in); a candidate stopped above a bound is above the final 48th best too.
         stage1 = Figures.empty(candidates.n)
-        sample = np.arange(min(candidates.n, max(FIRST_SAMPLE, candidates.n // 10)))
-        first, complete1, steps1 = evaluate(rover, candidates.take(sample), paths, variation_set[:1], progress, stop,
-                                            references)
-        stage1.put(sample, first)
-        if complete1 and sample.size < candidates.n:
-            ranked = np.sort(first.objective_m[first.arrived])
-            bound = float(ranked[STAGE2_CANDIDATES - 1]) if ranked.size >= STAGE2_CANDIDATES else math.inf
-            rest = np.arange(sample.size, candidates.n)
-            others, complete1, steps_rest = evaluate(rover, candidates.take(rest), paths, variation_set[:1], progress,
+        done, steps1, complete1 = 0, 0, True
+        while complete1 and done < candidates.n:
+            if done == 0:
+                size, bound = max(FIRST_SAMPLE, candidates.n // 10), math.inf
+            else:
+                size = ROUND_GROWTH * done
+                full = stage1.arrived[:done] & ~stage1.ruled_out[:done] & (stage1.runs[:done] == len(paths))
+                ranked = np.sort(stage1.objective_m[:done][full])
+                bound = float(ranked[STAGE2_CANDIDATES - 1]) if ranked.size >= STAGE2_CANDIDATES else math.inf
+            rows = np.arange(done, min(candidates.n, done + size))
+            figures_r, complete1, steps_r = evaluate(rover, candidates.take(rows), paths, variation_set[:1], progress,
                                                      stop, references, give_up_above_m=bound)
-            stage1.put(rest, others)
-            steps1 += steps_rest
+            stage1.put(rows, figures_r)
+            steps1 += steps_r
+            done = int(rows[-1]) + 1
         # Candidates stopped part-way have no figures for some path: they do not count.
         evaluated1 = stage1.runs == len(paths)
         # The current config's bounds: its own worst figures over every variation (stage 2 includes it).
