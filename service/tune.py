@@ -330,8 +330,9 @@ class TuneResult:
     candidate_steps: int
     elapsed_s: float
     stage1: dict[str, list[float]] = field(default_factory=dict)
-    #: Of the candidates evaluated, those stopped part-way once their cross-track error alone
-    #: was worse than the 48th best of those run in full before them (they could not be finalists).
+    #: Of the candidates evaluated, those stopped part-way once they could not be finalists: a
+    #: cross-track max (plus the worst RMS of their runs already finished) above the 48th best of
+    #: those run in full before them, or a run that failed or timed out.
     ruled_out_early: int = 0
 
 
@@ -548,8 +549,9 @@ def print_report(result: TuneResult, profile: str) -> None:
     print(f"searched: {result.candidates_evaluated} candidates x {len(result.paths)} paths "
           f"({', '.join(result.paths)}); finalists checked on {result.checked}")
     if result.ruled_out_early:
-        print(f"  ({result.ruled_out_early} of them stopped part-way: their cross-track error alone was already "
-              f"worse than the {STAGE2_CANDIDATES}th best)")
+        print(f"  ({result.ruled_out_early} of them stopped part-way once they could not be finalists: cross-track "
+              f"max + a finished run's RMS already worse than the {STAGE2_CANDIDATES}th best, or a run that failed "
+              "or timed out)")
     print(f"simulated {result.candidate_steps / 1e6:.1f} M candidate-steps in {result.elapsed_s:.1f} s")
     if result.stopped_early:
         print("stopped early (Ctrl-C): the best found so far")

@@ -225,7 +225,10 @@ class BatchRun:
     #: the rest of its run.
     give_up_above_m: float = math.inf
     #: Per candidate, who gives up with it: candidates of the same id (in any run of one lock step,
-    #: :func:`run_batches`) give up together, the first time one of them does.
+    #: :func:`run_batches`) give up together, the first time one of them does: once one's cross-track
+    #: max plus the worst cross-track RMS of the id's runs finished so far (where the ceiling is finite)
+    #: is above its ceiling (a search's objective of max + RMS is at least that), or once one fails or
+    #: times out (the id cannot have every run arrive).
     give_up_together: IntArray | None = None
 
 
@@ -380,6 +383,8 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
     if gave_up is not None and all(r.give_up_together is not None for r in runs):
         together = np.concatenate([np.asarray(r.give_up_together, dtype=np.int64) for r in runs])
         hopeless = np.zeros(int(together.max()) + 1, dtype=bool)
+        #: Per id, the worst cross-track RMS of its runs that arrived (final figures), where it counts.
+        finished_rms = np.zeros(hopeless.size)
     f = {name: np.zeros(n) for name in _FIGURES}
     f["rest_x"][:], f["rest_y"][:] = start_x, start_y
     out = {name: value.copy() for name, value in f.items()}
@@ -392,6 +397,8 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
     for k in range(n_steps + 1):
         t_s = k * run.dt_s
         if last_step is not None:  # a run whose time is up stops counting
+            if together is not None:  # timed out: this id cannot have every run arrive
+                hopeless[together[running & (last_step < k)]] = True
             running &= last_step >= k
         dt_s = 0.0 if last_t is None else t_s - last_t
         if run.odometry:
@@ -412,6 +419,8 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
         bad = ~np.isfinite(v_c + w_c + x + y + theta)
         if bad.any():
             failed[index[bad & running]] = True
+            if together is not None:
+                hopeless[together[bad & running]] = True
             running &= ~bad
             v_c, w_c = np.where(bad, 0.0, v_c), np.where(bad, 0.0, w_c)
         # The figures of service.tracking.metrics, for the candidates still running (the others' are final).
@@ -431,10 +440,12 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
             np.add(f["sum_sq"], d * d, out=f["sum_sq"], where=running)
             np.maximum(f["max_xt"], d, out=f["max_xt"], where=running)
             if gave_up is not None:
-                over = running & (f["max_xt"] > ceiling)
                 if together is not None:
+                    over = running & (f["max_xt"] + finished_rms[together] > ceiling)
                     hopeless[together[over]] = True
                     over = running & hopeless[together]
+                else:
+                    over = running & (f["max_xt"] > ceiling)
                 gave_up[index[over]] = True
                 running &= ~over
         f["steps"] += running
@@ -460,6 +471,11 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
             now_arrived = ending & near & stopped
             arrived[index[now_arrived]] = True
             running &= ~now_arrived
+            if together is not None:  # these runs' RMS is final: a floor under their id's objective
+                counted = now_arrived & np.isfinite(ceiling)
+                if counted.any():
+                    np.maximum.at(finished_rms, together[counted],
+                                  np.sqrt(f["sum_sq"][counted] / f["steps"][counted]))
         if not running.any() or (should_stop is not None and should_stop()):
             break
         if on_progress is not None and k % 200 == 0:
