@@ -15,9 +15,12 @@ rover:
 control:
   rate_hz: 20   # the autopilot streams pose at up to 40 Hz
   # Tuned for this rover by `neurotrack tune --config config/ardupilot-guided.yaml` (2000 candidates,
-  # at 20 Hz with ArduPilot's 0.25 s lag): the worst cross-track max over the benchmark paths and four
-  # rover variations 0.342 m, against 0.910 m for the paper's A=10, k2=k3=2 (which also missed the
-  # goal in one run), at the same per-step dv and jerk; with the corners' arcs within 0.1 m.
+  # at 20 Hz with ArduPilot's 0.25 s lag, before the pose predictor): the worst cross-track max over
+  # the benchmark paths and four rover variations 0.342 m, against 0.910 m for the paper's A=10,
+  # k2=k3=2 (which also missed the goal in one run), at the same per-step dv and jerk; with the
+  # corners' arcs within 0.1 m. Re-tuned with the predictor on (10000 candidates, seed 0, lag
+  # 0.2 s): still the best found; its worst case there is cross-track max 0.119 m, RMS 0.033 m,
+  # dv 0.050 m/s per step (20 Hz), peak jerk 9.2 m/s^3.
   controller: {kind: discrete, A: 9.85, B: 3.8, D: 3.8, k2: 2.42, k3: 5.3}
   path: {kind: mission, v0_mps: 1.0, tau_s: 0.5, corner_tolerance_m: 0.1}
   goal_tolerance_m: 0.05

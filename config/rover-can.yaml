@@ -12,10 +12,13 @@ rover:
     max_ang_accel_radps2: 2.0
 control:
   rate_hz: 100
-  # Tuned for this rover by `neurotrack tune --config config/rover-can.yaml` (2000 candidates): the
-  # worst cross-track max over the benchmark paths and four rover variations 0.076 m, against
-  # 0.352 m for the paper's A=10, k2=k3=2 (which also missed the goal in one run), at the same
-  # per-step dv and jerk. Re-tune after changing the limits or the lag.
+  # Tuned for this rover by `neurotrack tune --config config/rover-can.yaml` (2000 candidates,
+  # before the pose predictor: the worst cross-track max over the benchmark paths and four rover
+  # variations 0.076 m, against 0.352 m for the paper's A=10, k2=k3=2, which also missed the goal
+  # in one run, at the same per-step dv and jerk). Re-tuned with the predictor on (10000
+  # candidates, seed 0): still the best found; its worst case there is cross-track max 0.089 m,
+  # RMS 0.020 m, dv 0.008 m/s per step, peak jerk 63.3 m/s^3. Re-tune after changing the limits
+  # or the lag.
   controller: {kind: discrete, A: 7.6, B: 4.74, D: 4.74, k2: 7.74, k3: 10.3}
   path: {kind: waypoints, file: paths/demo.yaml, v0_mps: 0.6, tau_s: 0.5, tau2_m: 0.5}
   goal_tolerance_m: 0.1

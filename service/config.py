@@ -625,7 +625,9 @@ class ControlConfig(Model):
         ControllerConfig(kind="discrete", A=4.52, B=2.79, D=2.79, k2=5.72, k3=7.09),
         description="The discrete-path law (27)-(30). The defaults are the embedded rover's tuned gains "
         "(neurotrack tune, no --config: the worst cross-track max over the benchmark paths and four rover "
-        "variations 0.118 m against the hand-picked A=5, k3=6's 0.197 m, at the same per-step dv and jerk); "
+        "variations 0.118 m against the hand-picked A=5, k3=6's 0.197 m, at the same per-step dv and jerk; "
+        "re-tuned with the pose predictor on, 10000 candidates: still the best found, worst case 0.137 m, "
+        "RMS 0.030 m, dv 0.010 m/s per step, peak jerk 70.5 m/s^3); "
         "they suit a rover with little actuator lag (on bench/bench_tracking.py's 0.4 s-lag plant the hand-picked "
         "ones do better): tune a laggy rover's with neurotrack tune --config. The paper's own gains are in "
         "config/scenarios.")
