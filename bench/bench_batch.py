@@ -10,7 +10,8 @@ Prints:
 3. the same on the daemon's own setting: the planned reference (speed profile) on the demo loop,
    the realistic plant (50 ms lag, wheel limits, slip, encoder noise, odometry);
 4. with ``--tune``: ``neurotrack tune`` on config/rover-can.yaml (target: >= 10,000 candidates x
-   the benchmark paths in under a minute), its wall time and candidate-steps per second.
+   the benchmark paths in under a minute), its wall and CPU time (the CPU time moves less with the
+   load of a shared machine) and candidate-steps per second.
 
 numpy runs on one thread here (``OPENBLAS_NUM_THREADS=1`` is set below before numpy loads; the batch
 math is element-wise and uses no BLAS anyway). Run: python bench/bench_batch.py [--tune]
@@ -171,6 +172,7 @@ def main() -> None:
     parser.add_argument("--max-n", type=int, default=100_000, help="largest batch (default 100000)")
     args = parser.parse_args()
 
+    print("load average (1, 5, 15 min): {:.2f} {:.2f} {:.2f} on {} cores".format(*os.getloadavg(), os.cpu_count()))
     realtime, scalar_steps_per_s, over_bare = scalar_baseline()
     print(f"scalar runner, paper-discrete: {realtime:7.0f}x real time ({scalar_steps_per_s / 1e3:.1f} k steps/s), "
           f"target >= 1000x: {'met' if realtime >= 1000 else f'missed by {1000 / realtime:.2f}x'}; "
@@ -197,12 +199,12 @@ def main() -> None:
     if args.tune:
         from service.tune import benchmark_paths, tune
         config, _, _ = load_daemon_config(Path(CONFIG_DIR / "rover-can.yaml"))
-        started = time.perf_counter()
+        started, cpu_started = time.perf_counter(), time.process_time()
         result, *_ = tune(config, "config/rover-can.yaml", benchmark_paths(), args.candidates, 0, None, None, False)
-        elapsed = time.perf_counter() - started
+        elapsed, cpu_s = time.perf_counter() - started, time.process_time() - cpu_started
         print(f"neurotrack tune config/rover-can.yaml: {result.candidates_evaluated} candidates x "
               f"{len(result.paths)} paths ({result.ruled_out_early} stopped part-way as hopeless) + "
-              f"{len(result.variations)} variations of the finalists: {elapsed:.1f} s, "
+              f"{len(result.variations)} variations of the finalists: {elapsed:.1f} s ({cpu_s:.1f} s of CPU), "
               f"{result.candidate_steps / 1e6:.1f} M candidate-steps at "
               f"{result.candidate_steps / elapsed / 1e6:.2f} M/s "
               f"({result.candidate_steps / elapsed / scalar_steps_per_s:.1f}x the scalar runner's steps/s); "
