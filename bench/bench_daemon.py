@@ -2,6 +2,12 @@
 
     python bench/bench_daemon.py [--seconds 15] [--only cpu,rx,latency,loop]
 
+Where the CPU goes: ``NEUROTRACK_BENCH_PROFILE=/tmp/daemon.prof python bench/bench_daemon.py --child
+can-daemon 100 1 10 cpu`` runs one CAN child (100 Hz, recording on, 10 s) with a cProfile of the event
+loop's thread on its CPU-time clock over the measurement window, writes it to that file (``pstats``) and
+prints the top functions and the profiled CPU per cycle to stderr. The profiler makes every call
+dearer (about 3x here): read the shares, not the absolute figures.
+
 Every figure is printed beside a baseline measured in the same run, and as a
 ratio to it; nothing is asserted (the machine is shared: read the figures
 with the load in mind; the script prints the load average it started with).
@@ -215,11 +221,13 @@ class _Watcher:
         self.tracking = asyncio.Event()
         self.command_times: list[float] = []
         self.keep_commands = False
+        self.cycles_seen = 0
 
     def write(self, topic: str, message: dict[str, Any], log_time_ns: int | None = None) -> None:
         if topic == "/wheels/command":
             if self.keep_commands:
                 self.command_times.append(message["t_monotonic_s"])
+                self.cycles_seen += 1
         elif topic == "/state" and message["to_state"] == "tracking":
             self.tracking_since = time.monotonic()
             self.tracking.set()
@@ -371,6 +379,39 @@ class _suppress_cancel:
 
 # --- children: one measurement per process, a JSON line on stdout ---------------------------------------------------
 
+#: A file to write a cProfile of the event loop's thread to, over a child's measurement window (the
+#: ``--profile`` option; the profiler's own cost inflates every figure of that run: for where, not how much).
+PROFILE_ENV = "NEUROTRACK_BENCH_PROFILE"
+
+
+def start_profile() -> Any:
+    path = os.environ.get(PROFILE_ENV)
+    if not path:
+        return None
+    import cProfile
+
+    profiler = cProfile.Profile(time.thread_time)  # CPU time of this thread: GIL and select waits left out
+    profiler.enable()
+    return profiler
+
+
+def stop_profile(profiler: Any, cycles: int) -> None:
+    """Write the profile (``pstats`` format) and print its top functions per control cycle to stderr."""
+    if profiler is None:
+        return
+    import pstats
+
+    profiler.disable()
+    path = os.environ[PROFILE_ENV]
+    profiler.dump_stats(path)
+    stats = pstats.Stats(profiler, stream=sys.stderr)
+    total_s = sum(entry[2] for entry in stats.stats.values())  # type: ignore[attr-defined]
+    print(f"profile: {path}; {cycles} cycles, {1e6 * total_s / max(cycles, 1):.0f} us of own time per "
+          "cycle on the event loop's thread (profiled)", file=sys.stderr)
+    stats.sort_stats("cumulative").print_stats(45)
+
+
+
 
 def child_can_daemon(rate_hz: float, record: bool, seconds: float, measure: str) -> dict[str, Any]:
     """The CAN daemon with the simulator on its own thread: its CPU, or its loop's cycles, or pose->wire."""
@@ -392,6 +433,7 @@ def child_can_daemon(rate_hz: float, record: bool, seconds: float, measure: str)
             await watcher.tracking.wait()
             await asyncio.sleep(1.0)  # past the start ramp
             threads0 = daemon_threads_cpu_s(simulator.native_ids)
+            profiler = start_profile()
             cpu0, sim0, t0 = process_cpu_s(), simulator.cpu_s(), time.monotonic()
             watcher.keep_commands = True
             if listener is not None:
@@ -402,6 +444,7 @@ def child_can_daemon(rate_hz: float, record: bool, seconds: float, measure: str)
                 listener.recording = False
             cpu1, sim1, t1 = process_cpu_s(), simulator.cpu_s(), time.monotonic()
             threads1 = daemon_threads_cpu_s(simulator.native_ids)
+            stop_profile(profiler, watcher.cycles_seen)
             result["threads"] = {name: (threads1[name] - threads0.get(name, 0.0)) / (t1 - t0) for name in threads1}
             result["cpu_fraction"] = ((cpu1 - cpu0) - (sim1 - sim0)) / (t1 - t0)
             result["simulator_fraction"] = (sim1 - sim0) / (t1 - t0)
@@ -703,8 +746,42 @@ async def rx_driver(rate_hz: float, seconds: float, tap: Any = None) -> RxFigure
     return RxFigures(rate_hz, sender.sent, len(lags), sender.sent / max(sender.elapsed_s, 1e-9), lags)
 
 
+def codec_figures(frames: int = 20000) -> None:
+    """The codec's cost per frame: the layouts compiled from the DBC, beside cantools (the baseline)."""
+    import struct
+
+    from drivers.odrive import CanSimpleCodec
+    from service.config import CONFIG_DIR
+
+    codec = CanSimpleCodec.load(CONFIG_DIR / "odrive_cansimple.dbc")
+    payloads = [bytearray(struct.pack("<ff", 0.001 * i, -0.5 + 1e-4 * i)) for i in range(frames)]
+    message = codec.message(CMD_SET_INPUT_VEL)
+    rows = []
+    for name, work in (
+        ("decode, cantools", lambda: [codec.decode_with_cantools(CMD_ENCODER_ESTIMATES, p) for p in payloads]),
+        ("decode, layout", lambda: [codec.decode(CMD_ENCODER_ESTIMATES, p) for p in payloads]),
+        ("encode, cantools", lambda: [
+            can.Message(arbitration_id=LEFT_NODE << 5 | CMD_SET_INPUT_VEL, is_extended_id=False, data=message.encode(
+                {"Input_Vel": 0.001 * i, "Input_Torque_FF": 0.0}, scaling=True, strict=True)) for i in range(frames)]),
+        ("encode, layout", lambda: [codec.encode(LEFT_NODE, CMD_SET_INPUT_VEL, {"Input_Vel": 0.001 * i,
+                                                                                 "Input_Torque_FF": 0.0})
+                                    for i in range(frames)]),
+    ):
+        best = math.inf
+        for _ in range(3):
+            start = time.thread_time()
+            work()
+            best = min(best, (time.thread_time() - start) / frames)
+        rows.append((name, best))
+    print("   the codec per frame (Get_Encoder_Estimates in, Set_Input_Vel out; best of 3, thread CPU; both encodes "
+          "include making the can.Message):")
+    for i, (name, value) in enumerate(rows):
+        print(f"   {name:<17} {1e6 * value:6.2f} us  {ratio(value, rows[i - i % 2][1])} of cantools")
+
+
 def stage_rx(seconds: float) -> None:
     print("\n== CAN receive throughput: encoder estimates in, lag = frame timestamp to handling ==")
+    codec_figures()
     print("   (sender, receive thread and event loop share this process and its GIL: the virtual bus is "
           "in-process; median of 3 runs by lag p99)")
     print(f"   {'rate/s':>8} {'path':>8} {'sent/s':>9} {'handled':>9} {'lag p50':>11} {'lag p99':>11} "
