@@ -1,0 +1,337 @@
+"""The planned path's lookups in the array form (:class:`service.tracking.batch.BatchPlannedPath`)
+where their shortcuts are tight: the planned speed's table of the pieces that can set it, the
+pruned search of a corner's samples, the walks from a piece to the next, several references of
+different lengths in one batch.
+
+Each lookup is held to the scalar core's own answer: the planned speed to
+:func:`planned_speed_mps` over every piece (the definition, nothing left out), the closest
+sample to the first smallest distance over every sample, the pose to the scalar path's. The
+lookups that only ``sample`` reaches are called directly here (``_pose_kappa_at``,
+``_closest_sample``): a shortcut that is wrong for a single point shows there, where a run of the
+tracker would have to happen to pass that point."""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import pytest
+
+from service.tracking.batch import BatchPlannedPath
+from service.tracking.paths import PlannedWaypointPath
+from service.tracking.speed_profile import CornerPiece, ProfileLimits, planned_speed_mps
+from service.tracking.types import Pose2D
+
+EXACT = {"rel": 1e-12, "abs": 1e-12}
+
+
+def limits_of(accel_mps2: float, lag_s: float, tolerance_m: float = 0.3, max_speed_mps: float = 1.0) -> ProfileLimits:
+    return ProfileLimits(max_speed_mps=max_speed_mps, max_turn_rate_radps=5.0, max_wheel_rim_mps=2.5, track_width_m=0.4,
+                         max_accel_mps2=accel_mps2, max_ang_accel_radps2=2.0, actuator_lag_s=lag_s,
+                         corner_tolerance_m=tolerance_m)
+
+
+#: Two slow corners whose legs leave 0.3 mm of straight at the start and at the end: the first and
+#: the last interval of the speed's table lie in those short straights, their neighbours in the
+#: corners (the corners take 0.999 of the short legs).
+SHORT_ENDS = [(0.0, 0.0), (0.3, 0.0), (0.3, 3.0), (0.0, 3.0)]
+ELL = [(0.0, 0.0), (4.0, 0.0), (4.0, 4.0)]
+SLANTED = [(1.0, 2.0), (4.0, 3.0), (2.0, 6.0), (-1.0, 5.5)]
+#: A corner whose curve crosses both axes (samples of both signs), then a wide turn: the block
+#: search of the corner's samples is tested where a sign error in a centre shows.
+ABOUT_ORIGIN = [(-3.0, -0.2), (0.3, -0.2), (0.3, 3.0), (6.0, 6.0)]
+#: A single straight piece: its speed table is one piece wide.
+STRAIGHT = [(0.0, 0.0), (2.35, 0.0)]
+#: Shorter than two of the speed table's 0.1 m intervals.
+STUB = [(0.0, 0.0), (0.15, 0.0)]
+
+#: Limits the planned speed is tried with: a finite acceleration with and without a lag, a
+#: rover that accelerates at once but lags (braking curves cap + d / lag) and one that does both
+#: at once (every curve but the caps infinite: the speed is the cap of the piece at s).
+SPEED_LIMITS = [(0.5, 0.1), (0.8, 0.0), (math.inf, 0.05), (math.inf, 0.0)]
+PATHS = {"short-ends": SHORT_ENDS, "slanted": SLANTED, "straight": STRAIGHT, "stub": STUB, "ell": ELL,
+         "about-origin": ABOUT_ORIGIN}
+
+
+def arr(values: Sequence[float]) -> np.ndarray:
+    return np.array(values, dtype=np.float64)
+
+
+def planned(points: Sequence[tuple[float, float]], limits: ProfileLimits, **lead: float) -> PlannedWaypointPath:
+    return PlannedWaypointPath(points, 1.0, 0.0, limits, **lead)
+
+
+def speed_by_definition(reference: PlannedWaypointPath, s_m: float) -> float:
+    return planned_speed_mps(s_m, reference.pieces, reference.caps_mps, reference.smooth_length_m, reference.limits)
+
+
+def arc_lengths_to_try(reference: PlannedWaypointPath) -> list[float]:
+    """A fine grid, every piece's ends and points a hair either side of them, every 0.1 m mark
+    (the table's intervals are no longer), and points off the path on both sides."""
+    length = reference.smooth_length_m
+    out = [length * i / 997 for i in range(998)]
+    for p in reference.pieces:
+        for edge in (p.s_start_m, p.s_end_m):
+            out += [edge, math.nextafter(edge, -math.inf), math.nextafter(edge, math.inf), edge - 1e-4, edge + 1e-4]
+    out += [0.1 * k for k in range(int(length / 0.1) + 1)]
+    out += [-50.0, -1.0, -1e-9, length + 1e-9, length + 0.05, length + 50.0]
+    return out
+
+
+def assert_close(got: np.ndarray, want: Sequence[float]) -> None:
+    """Equal to rounding (1e-12 relative or absolute), infinities equal."""
+    np.testing.assert_allclose(got, np.array(want, dtype=np.float64), rtol=1e-12, atol=1e-12)
+
+
+def assert_speeds(got: np.ndarray, want: Sequence[float], where: Sequence[float]) -> None:
+    assert len(want) == len(where)
+    assert_close(got, want)
+
+
+# --- the planned speed ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("accel", "lag"), SPEED_LIMITS)
+@pytest.mark.parametrize("name", ["short-ends", "slanted", "straight", "stub"])
+def test_the_planned_speed_is_the_minimum_over_every_piece_on_and_off_the_path(
+        name: str, accel: float, lag: float) -> None:
+    reference = planned(PATHS[name], limits_of(accel, lag))
+    where = arc_lengths_to_try(reference)
+    got = BatchPlannedPath(reference, 1).planned_speed(arr(where))
+    assert_speeds(got, [speed_by_definition(reference, s) for s in where], where)
+
+
+def test_the_short_ends_are_where_the_tables_first_and_last_intervals_lie() -> None:
+    # (What the path above is for.) 0.3 mm of straight at each end, at 1 m/s, next to corners
+    # capped at 0.28 m/s; a rover that brakes and accelerates at once: 1 m/s on each straight
+    # (up to the path's end, where the last piece is behind: its curve is infinite there).
+    reference = planned(SHORT_ENDS, limits_of(math.inf, 0.0))
+    first, last = reference.pieces[0], reference.pieces[-1]
+    assert not isinstance(first, CornerPiece) and not isinstance(last, CornerPiece)
+    assert first.length_m == pytest.approx(3e-4) and last.length_m == pytest.approx(3e-4)
+    assert reference.caps_mps[1] < 0.3 and reference.caps_mps[-2] < 0.3
+    length = reference.smooth_length_m
+    got = BatchPlannedPath(reference, 1).planned_speed(arr([0.0, 1e-4, length - 1e-4, 1.0]))
+    assert got.tolist()[:3] == [1.0, 1.0, 1.0]
+    assert got[3] == reference.caps_mps[2] == 1.0  # on the long straight between the corners
+
+
+def test_planned_speeds_of_references_of_different_lengths_in_one_batch_are_each_their_own() -> None:
+    # Three references, one piece to five, each candidate asked at its own arc length (the
+    # references' tables of different widths are padded into one).
+    for accel, lag in SPEED_LIMITS:
+        limits = limits_of(accel, lag)
+        references = [planned(SHORT_ENDS, limits), planned(STRAIGHT, limits), planned(ELL, limits)]
+        assert len({len(r.pieces) for r in references}) == 3
+        rows: list[tuple[int, float]] = []
+        for which, reference in enumerate(references):
+            rows += [(which, s) for s in arc_lengths_to_try(reference)[::3]]
+            rows += [(which, reference.smooth_length_m), (which, 0.0)]
+        which = np.array([r[0] for r in rows])
+        batched = BatchPlannedPath(references, which.size, which=which)
+        got = batched.planned_speed(arr([r[1] for r in rows]))
+        assert_speeds(got, [speed_by_definition(references[w], s) for w, s in rows], [s for _, s in rows])
+
+
+def test_a_short_reference_after_a_slow_one_is_not_slowed_by_it() -> None:
+    # The straight's rows of the table are padded with its own piece, never the corner's before it:
+    # at arc lengths where the first reference is in its slow corner, the straight is at 1 m/s.
+    limits = limits_of(math.inf, 0.0)
+    references = [planned(SHORT_ENDS, limits), planned(STRAIGHT, limits)]
+    corner = references[0].pieces[1]
+    s = arr([corner.s_start_m + 0.1, corner.s_start_m + 0.3])
+    batched = BatchPlannedPath(references, 4, which=np.array([0, 0, 1, 1]))
+    got = batched.planned_speed(np.concatenate([s, s]))
+    assert got.tolist() == [references[0].caps_mps[1]] * 2 + [1.0, 1.0]
+
+
+@pytest.mark.parametrize("name", ["slanted", "ell"])
+def test_the_planned_speed_above_1_mps_is_the_minimum_over_every_piece(name: str) -> None:
+    # At 2 m/s on the straights the braking curves into the corners cross the straights' caps
+    # above 1 m/s (the table's margin is relative there).
+    reference = planned(PATHS[name], limits_of(0.5, 0.1, max_speed_mps=2.0))
+    assert max(reference.caps_mps) == 2.0
+    where = arc_lengths_to_try(reference)
+    got = BatchPlannedPath(reference, 1).planned_speed(arr(where))
+    assert_speeds(got, [speed_by_definition(reference, s) for s in where], where)
+
+
+# --- the pose and curvature at an arc length ----------------------------------------------------------
+
+
+def arc_lengths_on_pieces(reference: PlannedWaypointPath) -> list[float]:
+    """Each corner's every sample and the midpoints between them (its last interval too), each
+    piece's ends and a hair either side, points along each straight, and off the path."""
+    out: list[float] = []
+    for p in reference.pieces:
+        if isinstance(p, CornerPiece):
+            out += [p.s_start_m + i * p.ds_m for i in range(len(p.xs))]
+            out += [p.s_start_m + (i + 0.5) * p.ds_m for i in range(len(p.xs) - 1)]
+            out += [p.s_end_m - 0.25 * p.ds_m, p.s_end_m - 1e-9]
+        else:
+            out += [p.s_start_m + p.length_m * k / 7 for k in range(8)]
+        for edge in (p.s_start_m, p.s_end_m):
+            out += [edge, math.nextafter(edge, -math.inf), math.nextafter(edge, math.inf)]
+    length = reference.smooth_length_m
+    return out + [-1.0, -1e-12, length + 1e-12, length + 1.0]
+
+
+def scalar_pose_kappa(reference: PlannedWaypointPath, s_m: float) -> tuple[float, float, float, float]:
+    pose, kappa = reference.smooth_pose_at(s_m)  # (its piece hint only speeds the walk)
+    return pose.x_m, pose.y_m, pose.theta_rad, kappa
+
+
+@pytest.mark.parametrize("name", ["short-ends", "slanted", "straight", "about-origin"])
+def test_the_pose_and_curvature_at_any_arc_length_are_the_scalar_paths_from_any_hint(name: str) -> None:
+    reference = planned(PATHS[name], limits_of(0.5, 0.1))
+    where = arc_lengths_on_pieces(reference)
+    want = [scalar_pose_kappa(reference, s) for s in where]
+    n = len(where)
+    batched = BatchPlannedPath(reference, n)
+    top = len(reference.pieces) - 1
+    rng = np.random.default_rng(3)
+    for hint in (None, np.zeros(n, dtype=np.int64), np.full(n, top), rng.integers(-2, top + 3, n)):
+        got = batched._pose_kappa_at(arr(where), hint=hint)
+        for column in range(4):
+            assert_close(got[column], [w[column] for w in want])
+    # What is not asked for is left out.
+    x, _, _, kappa = batched._pose_kappa_at(arr(where), want_pose=False, hint=None)
+    assert x.size == 0
+    assert_close(kappa, [w[3] for w in want])
+    x, _, _, kappa = batched._pose_kappa_at(arr(where), want_kappa=False, hint=None)
+    assert kappa.size == 0
+    assert_close(x, [w[0] for w in want])
+
+
+def test_the_pose_on_references_of_different_lengths_in_one_batch_is_each_ones_own() -> None:
+    limits = limits_of(0.5, 0.1)
+    references = [planned(SLANTED, limits), planned(STRAIGHT, limits), planned(SHORT_ENDS, limits)]
+    rows = [(w, s) for w, r in enumerate(references) for s in arc_lengths_on_pieces(r)[::2]]
+    which = np.array([w for w, _ in rows])
+    batched = BatchPlannedPath(references, which.size, which=which)
+    s = arr([s for _, s in rows])
+    want = [scalar_pose_kappa(references[w], s_i) for w, s_i in rows]
+    rng = np.random.default_rng(4)
+    n_pieces = sum(len(r.pieces) for r in references)
+    for hint in (None, rng.integers(0, n_pieces, which.size)):
+        got = batched._pose_kappa_at(s, hint=hint)
+        for column in range(4):
+            assert_close(got[column], [w[column] for w in want])
+
+
+# --- the closest sample of a corner ----------------------------------------------------------------------
+
+
+def first_closest(piece: CornerPiece, px: np.ndarray, py: np.ndarray) -> list[int]:
+    """The first smallest squared distance over every sample, as CornerPiece.closest_along_m."""
+    xs, ys = np.array(piece.xs), np.array(piece.ys)
+    d_sq = (xs[None, :] - px[:, None]) ** 2 + (ys[None, :] - py[:, None]) ** 2
+    return np.argmin(d_sq, axis=1).tolist()
+
+
+@pytest.mark.parametrize("name", ["ell", "about-origin", "slanted"])
+def test_the_pruned_search_finds_the_first_closest_sample_anywhere_about_a_corner(name: str) -> None:
+    # A grid over the corner and well around it (the centre of its curve too, where every sample
+    # is about as far and the nearest block's centre says little), and points on every sample.
+    reference = planned(PATHS[name], limits_of(0.5, 0.1, tolerance_m=0.3))
+    batched = BatchPlannedPath(reference, 1)
+    corners = [(i, p) for i, p in enumerate(reference.pieces) if isinstance(p, CornerPiece)]
+    assert corners
+    for index, piece in corners:
+        xs, ys = np.array(piece.xs), np.array(piece.ys)
+        span = max(np.ptp(xs), np.ptp(ys))
+        gx, gy = np.meshgrid(np.linspace(xs.min() - 1.5 * span, xs.max() + 1.5 * span, 61),
+                             np.linspace(ys.min() - 1.5 * span, ys.max() + 1.5 * span, 61))
+        px, py = np.concatenate([gx.ravel(), xs]), np.concatenate([gy.ravel(), ys])
+        got = batched._closest_sample(index, px, py)
+        assert got.tolist() == first_closest(piece, px, py)
+        # The scalar loop itself on a few of them.
+        for k in range(0, px.size, 97):
+            assert got[k] * piece.ds_m == pytest.approx(piece.closest_along_m(float(px[k]), float(py[k])), **EXACT)
+
+
+def test_points_equally_far_from_two_samples_of_different_blocks_take_the_first() -> None:
+    # On the perpendicular bisector of sample j (an early block) and sample k (a later one), both
+    # the closest: the first smallest is j, which the window about the nearest block centre may
+    # not hold.
+    reference = planned(ELL, limits_of(0.5, 0.1, tolerance_m=0.3))
+    batched = BatchPlannedPath(reference, 1)
+    index, piece = next((i, p) for i, p in enumerate(reference.pieces) if isinstance(p, CornerPiece))
+    xs, ys = np.array(piece.xs), np.array(piece.ys)
+    n = xs.size
+    pairs = [(j, n - 1 - j) for j in range(0, n // 2 - 20, 5)]
+    px, py, want = [], [], []
+    for j, k in pairs:
+        mx, my = 0.5 * (xs[j] + xs[k]), 0.5 * (ys[j] + ys[k])
+        nx, ny = -(ys[k] - ys[j]), xs[k] - xs[j]  # along the bisector, towards the curve's centre
+        for t in (0.5, 1.0, 2.0):
+            x, y = mx + t * nx, my + t * ny
+            d_sq = (xs - x) ** 2 + (ys - y) ** 2
+            px.append(x)
+            py.append(y)
+            want.append(int(np.argmin(d_sq)))
+    got = batched._closest_sample(index, arr(px), arr(py))
+    assert got.tolist() == want
+
+
+# --- the rover's closest point on the path -----------------------------------------------------------------
+
+
+def points_about_the_corners(reference: PlannedWaypointPath) -> list[tuple[float, float]]:
+    """On a corner's samples (every third, and every one of its first and last four), beside them
+    on both sides, and midway between two, for every corner; and about every joint of two pieces."""
+    out: list[tuple[float, float]] = []
+    for p in reference.pieces:
+        if not isinstance(p, CornerPiece):
+            continue
+        n = len(p.xs)
+        for i in sorted({*range(0, n, 3), *range(4), *range(n - 4, n)}):
+            x, y, th = p.xs[i], p.ys[i], p.thetas[i]
+            out += [(x, y)] + [(x - d * math.sin(th), y + d * math.cos(th)) for d in (0.003, -0.003, 0.05)]
+            if i + 1 < n:
+                out.append((0.5 * (x + p.xs[i + 1]), 0.5 * (y + p.ys[i + 1])))
+    for p in reference.pieces[1:]:
+        pose, _ = reference.smooth_pose_at(p.s_start_m)
+        c, s = math.cos(pose.theta_rad), math.sin(pose.theta_rad)
+        for along, off in ((-0.01, 0.02), (-0.01, -0.02), (0.0, 0.1), (0.01, 0.02), (0.005, -0.3)):
+            out.append((pose.x_m + along * c - off * s, pose.y_m + along * s + off * c))
+    return out
+
+
+def assert_sampled_alike(got: object, scalars: Sequence[PlannedWaypointPath], t_s: float,
+                         robots: Sequence[tuple[float, float]], batched: BatchPlannedPath) -> None:
+    wants = [scalar.sample(t_s, Pose2D(r[0], r[1], 0.0)) for scalar, r in zip(scalars, robots, strict=True)]
+    for name, column in (("x_m", [w.pose.x_m for w in wants]), ("y_m", [w.pose.y_m for w in wants]),
+                         ("theta_rad", [w.pose.theta_rad for w in wants]), ("v_d", [w.v_d for w in wants]),
+                         ("w_d", [w.w_d for w in wants])):
+        np.testing.assert_allclose(getattr(got, name), column, rtol=1e-12, atol=1e-12, err_msg=name)
+    np.testing.assert_allclose(batched.s_robot_m, [s.s_robot_m for s in scalars], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["ell", "about-origin", "slanted"])
+def test_the_closest_point_searched_over_the_whole_path_is_the_scalar_paths(name: str) -> None:
+    # The rovers wait at the start while their desired point (free to lead by 100 m) runs to the
+    # end: then each rover's closest point is searched over every piece, in order. Each is put
+    # about a corner or a joint; then each moves on 2 cm (searched from its own piece on).
+    def make() -> PlannedWaypointPath:
+        return planned(PATHS[name], limits_of(0.5, 0.1), free_lead_m=100.0, max_lead_m=200.0)
+
+    robots = points_about_the_corners(make())
+    n = len(robots)
+    scalar, batched = make(), BatchPlannedPath(make(), n)
+    start = PATHS[name][0]
+    k = 0
+    while scalar.s_d_m < scalar.smooth_length_m:
+        dt = 0.0 if k == 0 else 0.2
+        scalar.sample(0.2 * k, Pose2D(start[0], start[1], 0.0))
+        batched.sample(k, 0.2 * k, dt, np.full(n, start[0]), np.full(n, start[1]))
+        k += 1
+        assert k < 500
+    scalars = [copy.copy(scalar) for _ in range(n)]  # (its state is numbers; its pieces are immutable)
+    got = batched.sample(k, 0.2 * k, 0.2, arr([r[0] for r in robots]), arr([r[1] for r in robots]))
+    assert_sampled_alike(got, scalars, 0.2 * k, robots, batched)
+    moved = [(x + 0.02, y - 0.01) for x, y in robots]
+    got = batched.sample(k + 1, 0.2 * (k + 1), 0.2, arr([r[0] for r in moved]), arr([r[1] for r in moved]))
+    assert_sampled_alike(got, scalars, 0.2 * (k + 1), moved, batched)
