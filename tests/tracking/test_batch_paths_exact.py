@@ -19,8 +19,8 @@ from collections.abc import Sequence
 import numpy as np
 import pytest
 
-from service.tracking.batch import BatchPlannedPath
-from service.tracking.paths import PlannedWaypointPath
+from service.tracking.batch import BatchPlannedPath, BatchWaypointPath
+from service.tracking.paths import PlannedWaypointPath, WaypointPath
 from service.tracking.speed_profile import CornerPiece, ProfileLimits, planned_speed_mps
 from service.tracking.types import Pose2D
 
@@ -42,6 +42,9 @@ SLANTED = [(1.0, 2.0), (4.0, 3.0), (2.0, 6.0), (-1.0, 5.5)]
 #: A corner whose curve crosses both axes (samples of both signs), then a wide turn: the block
 #: search of the corner's samples is tested where a sign error in a centre shows.
 ABOUT_ORIGIN = [(-3.0, -0.2), (0.3, -0.2), (0.3, 3.0), (6.0, 6.0)]
+#: A hairpin: a turn of 159 degrees on a small curve, whose two ends are near each other; about its
+#: curve's centre the closest sample can lie blocks away from the nearest block centre.
+HAIRPIN = [(-4.0, -0.75), (0.0, -0.75), (-4.0, 0.75)]
 #: A single straight piece: its speed table is one piece wide.
 STRAIGHT = [(0.0, 0.0), (2.35, 0.0)]
 #: Shorter than two of the speed table's 0.1 m intervals.
@@ -52,7 +55,7 @@ STUB = [(0.0, 0.0), (0.15, 0.0)]
 #: at once (every curve but the caps infinite: the speed is the cap of the piece at s).
 SPEED_LIMITS = [(0.5, 0.1), (0.8, 0.0), (math.inf, 0.05), (math.inf, 0.0)]
 PATHS = {"short-ends": SHORT_ENDS, "slanted": SLANTED, "straight": STRAIGHT, "stub": STUB, "ell": ELL,
-         "about-origin": ABOUT_ORIGIN}
+         "about-origin": ABOUT_ORIGIN, "hairpin": HAIRPIN}
 
 
 def arr(values: Sequence[float]) -> np.ndarray:
@@ -175,7 +178,7 @@ def arc_lengths_on_pieces(reference: PlannedWaypointPath) -> list[float]:
         for edge in (p.s_start_m, p.s_end_m):
             out += [edge, math.nextafter(edge, -math.inf), math.nextafter(edge, math.inf)]
     length = reference.smooth_length_m
-    return out + [-1.0, -1e-12, length + 1e-12, length + 1.0]
+    return [*out, -1.0, -1e-12, length + 1e-12, length + 1.0]
 
 
 def scalar_pose_kappa(reference: PlannedWaypointPath, s_m: float) -> tuple[float, float, float, float]:
@@ -231,25 +234,52 @@ def first_closest(piece: CornerPiece, px: np.ndarray, py: np.ndarray) -> list[in
     return np.argmin(d_sq, axis=1).tolist()
 
 
-@pytest.mark.parametrize("name", ["ell", "about-origin", "slanted"])
+def centre_of_curvature(piece: CornerPiece, i: int) -> tuple[float, float]:
+    radius = 1.0 / piece.kappas[i]
+    return piece.xs[i] - radius * math.sin(piece.thetas[i]), piece.ys[i] + radius * math.cos(piece.thetas[i])
+
+
+@pytest.mark.parametrize("name", ["ell", "about-origin", "slanted", "hairpin"])
 def test_the_pruned_search_finds_the_first_closest_sample_anywhere_about_a_corner(name: str) -> None:
-    # A grid over the corner and well around it (the centre of its curve too, where every sample
-    # is about as far and the nearest block's centre says little), and points on every sample.
+    # A grid over the corner and well around it, points on every sample, and points about the
+    # centre of the curve's middle (where every sample is about as far and the nearest block's
+    # centre says little about where the closest sample is).
     reference = planned(PATHS[name], limits_of(0.5, 0.1, tolerance_m=0.3))
     batched = BatchPlannedPath(reference, 1)
     corners = [(i, p) for i, p in enumerate(reference.pieces) if isinstance(p, CornerPiece)]
     assert corners
+    rng = np.random.default_rng(8)
     for index, piece in corners:
         xs, ys = np.array(piece.xs), np.array(piece.ys)
         span = max(np.ptp(xs), np.ptp(ys))
         gx, gy = np.meshgrid(np.linspace(xs.min() - 1.5 * span, xs.max() + 1.5 * span, 61),
                              np.linspace(ys.min() - 1.5 * span, ys.max() + 1.5 * span, 61))
-        px, py = np.concatenate([gx.ravel(), xs]), np.concatenate([gy.ravel(), ys])
+        cx, cy = centre_of_curvature(piece, xs.size // 2)
+        px = np.concatenate([gx.ravel(), xs, cx + rng.uniform(-0.01, 0.01, 3000)])
+        py = np.concatenate([gy.ravel(), ys, cy + rng.uniform(-0.01, 0.01, 3000)])
         got = batched._closest_sample(index, px, py)
         assert got.tolist() == first_closest(piece, px, py)
         # The scalar loop itself on a few of them.
         for k in range(0, px.size, 97):
             assert got[k] * piece.ds_m == pytest.approx(piece.closest_along_m(float(px[k]), float(py[k])), **EXACT)
+
+
+def test_about_the_hairpins_centre_the_closest_sample_is_blocks_from_the_nearest_block_centre() -> None:
+    # (What the hairpin above is for.) Blocks of 16 samples, their centres the samples' mean.
+    reference = planned(HAIRPIN, limits_of(0.5, 0.1, tolerance_m=0.3))
+    piece = next(p for p in reference.pieces if isinstance(p, CornerPiece))
+    xs, ys = np.array(piece.xs), np.array(piece.ys)
+    starts = np.arange(0, xs.size, 16)
+    bx, by = np.add.reduceat(xs, starts) / np.diff([*starts, xs.size]), np.add.reduceat(ys, starts) / np.diff(
+        [*starts, xs.size])
+    cx, cy = centre_of_curvature(piece, xs.size // 2)
+    rng = np.random.default_rng(8)
+    px, py = cx + rng.uniform(-0.01, 0.01, 3000), cy + rng.uniform(-0.01, 0.01, 3000)
+    closest_block = np.array(first_closest(piece, px, py)) // 16
+    nearest_block = np.argmin((bx[None, :] - px[:, None]) ** 2 + (by[None, :] - py[:, None]) ** 2, axis=1)
+    apart = closest_block - nearest_block
+    assert (apart == 2).any() and (apart >= 3).any() and (apart <= -2).any()
+    assert abs(piece.thetas[-1]) > math.radians(155.0)
 
 
 def test_points_equally_far_from_two_samples_of_different_blocks_take_the_first() -> None:
@@ -335,3 +365,58 @@ def test_the_closest_point_searched_over_the_whole_path_is_the_scalar_paths(name
     moved = [(x + 0.02, y - 0.01) for x, y in robots]
     got = batched.sample(k + 1, 0.2 * (k + 1), 0.2, arr([r[0] for r in moved]), arr([r[1] for r in moved]))
     assert_sampled_alike(got, scalars, 0.2 * (k + 1), moved, batched)
+
+
+# --- the waypoint path: each rover searches its own run of segments ----------------------------------------
+
+ZIGZAG = [(0.0, 0.0), (2.0, 0.0), (2.0, 1.0), (0.0, 1.0), (0.0, 2.0)]
+
+
+def test_a_rover_searches_only_its_own_segments_when_another_searches_more() -> None:
+    # Rover 0 keeps up with its desired point, rover 1 waits at the start: rover 0 searches its one
+    # segment while rover 1 searches three. Then rover 0 stands 10 cm beside the last segment,
+    # past its own: its closest point stays on its own segment (the end of the third), as the
+    # scalar path finds it, and so does the speed it is given.
+    def make() -> WaypointPath:
+        return WaypointPath(ZIGZAG, 1.0, 0.0, 0.8)
+
+    scalars, batched = [make(), make()], BatchWaypointPath(make(), 2)
+    rover = (0.0, 0.0)
+    for k in range(40):
+        t = 0.1 * k
+        if k == 39:
+            rover = (-0.1, 1.8)
+        robots = [rover, (0.0, 0.0)]
+        got = batched.sample(k, t, 0.0 if k == 0 else 0.1, arr([r[0] for r in robots]), arr([r[1] for r in robots]))
+        wants = [s.sample(t, Pose2D(r[0], r[1], 0.0)) for s, r in zip(scalars, robots, strict=True)]
+        np.testing.assert_allclose(got.x_m, [w.pose.x_m for w in wants], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(got.v_d, [w.v_d for w in wants], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(batched.s_robot_m, [s.s_robot_m for s in scalars], rtol=1e-12, atol=1e-12)
+        rover = (float(got.x_m[0]), float(got.y_m[0]))  # on its desired point
+    assert 3.0 < scalars[0].s_d_m < 5.0  # the point on the third segment
+    assert scalars[0].s_robot_m == pytest.approx(5.0, **EXACT)  # the third's end, not the fourth
+
+
+def test_a_rover_on_the_planned_path_searches_only_its_own_pieces_when_another_searches_more() -> None:
+    # As on the waypoint path: rover 0 keeps up with its desired point (free to lead by 100 m,
+    # so both points move alike), rover 1 waits at the start and searches every piece up to its
+    # point. Each is the only one on its kind of piece at times (a straight, a corner's curve).
+    def make() -> PlannedWaypointPath:
+        return planned(ZIGZAG, limits_of(0.5, 0.1, tolerance_m=0.1), free_lead_m=100.0, max_lead_m=200.0)
+
+    scalars, batched = [make(), make()], BatchPlannedPath(make(), 2)
+    rover = (0.0, 0.0)
+    for k in range(60):
+        t = 0.1 * k
+        if k == 59:
+            rover = (-0.1, 1.8)
+        robots = [rover, (0.0, 0.0)]
+        got = batched.sample(k, t, 0.0 if k == 0 else 0.1, arr([r[0] for r in robots]), arr([r[1] for r in robots]))
+        wants = [s.sample(t, Pose2D(r[0], r[1], 0.0)) for s, r in zip(scalars, robots, strict=True)]
+        np.testing.assert_allclose(got.x_m, [w.pose.x_m for w in wants], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(got.v_d, [w.v_d for w in wants], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(batched.s_robot_m, [s.s_robot_m for s in scalars], rtol=1e-12, atol=1e-12)
+        rover = (float(got.x_m[0]), float(got.y_m[0]))
+    last_piece = scalars[0].pieces[-1]
+    assert scalars[0].s_d_m < last_piece.s_start_m  # the point not yet on the last leg
+    assert scalars[0].s_robot_m < last_piece.s_start_m  # nor the rover's closest point, 10 cm beside it
