@@ -150,12 +150,13 @@ def test_a_short_reference_after_a_slow_one_is_not_slowed_by_it() -> None:
     assert got.tolist() == [references[0].caps_mps[1]] * 2 + [1.0, 1.0]
 
 
-@pytest.mark.parametrize("name", ["slanted", "ell"])
-def test_the_planned_speed_above_1_mps_is_the_minimum_over_every_piece(name: str) -> None:
-    # At 2 m/s on the straights the braking curves into the corners cross the straights' caps
-    # above 1 m/s (the table's margin is relative there).
-    reference = planned(PATHS[name], limits_of(0.5, 0.1, max_speed_mps=2.0))
-    assert max(reference.caps_mps) == 2.0
+def test_the_planned_speed_above_1_mps_is_the_minimum_over_every_piece() -> None:
+    # At 2 m/s on 8 m legs the braking curve into the corner crosses the first straight's cap,
+    # and the accelerating curve out of it the last one's, above 1 m/s (where the table's margin
+    # is relative).
+    reference = planned([(0.0, 0.0), (8.0, 0.0), (8.0, 6.0)], limits_of(0.5, 0.1, max_speed_mps=2.0))
+    assert reference.caps_mps[0] == reference.caps_mps[2] == 2.0
+    assert speed_by_definition(reference, 1.0) == 2.0 and speed_by_definition(reference, 7.0) < 2.0
     where = arc_lengths_to_try(reference)
     got = BatchPlannedPath(reference, 1).planned_speed(arr(where))
     assert_speeds(got, [speed_by_definition(reference, s) for s in where], where)
