@@ -19,7 +19,8 @@ from collections.abc import Sequence
 import numpy as np
 import pytest
 
-from service.tracking.batch import BatchPlannedPath, BatchWaypointPath
+from service.tracking.batch import BatchPathDistance, BatchPlannedPath, BatchWaypointPath
+from service.tracking.geometry import PathTracker, Polyline
 from service.tracking.paths import PlannedWaypointPath, WaypointPath
 from service.tracking.speed_profile import CornerPiece, ProfileLimits, planned_speed_mps
 from service.tracking.types import Pose2D
@@ -421,3 +422,69 @@ def test_a_rover_on_the_planned_path_searches_only_its_own_pieces_when_another_s
     last_piece = scalars[0].pieces[-1]
     assert scalars[0].s_d_m < last_piece.s_start_m  # the point not yet on the last leg
     assert scalars[0].s_robot_m < last_piece.s_start_m  # nor the rover's closest point, 10 cm beside it
+
+
+# --- the distance to the path: a point that jumps ------------------------------------------------------------
+
+
+def test_a_point_that_jumps_across_the_origin_is_measured_against_every_segment_again() -> None:
+    # A square about the origin, every segment within the window: after the first search a row
+    # measures only its anchor and the anchor's neighbours while it cannot have left them. Each
+    # rover jumps to the opposite side (by x only, by y only, by both): its closest segment is then
+    # the one facing its last, which only a search of the whole window finds.
+    square = Polyline([(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (-1.0, -0.9)])
+    walks = [[(0.9, 0.1), (-0.9, 0.1)], [(0.1, 0.9), (0.1, -0.9)], [(0.3, -0.9), (-0.3, 0.9)],
+             [(0.2, -0.95), (0.2, -0.9)]]
+    distance = BatchPathDistance(square, len(walks), window_m=100.0)
+    trackers = [PathTracker(square, window_m=100.0) for _ in walks]
+    for k in range(2):
+        points = [w[k] for w in walks]
+        got = distance.distance(arr([p[0] for p in points]), arr([p[1] for p in points]))
+        want = [abs(t.project(*p).distance_m) for t, p in zip(trackers, points, strict=True)]
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    # By hand: each is 0.1 m inside the side it jumped to (the last one crept 5 cm, still 0.1 m in).
+    np.testing.assert_allclose(got, [0.1, 0.1, 0.1, 0.1], rtol=1e-12, atol=1e-12)
+
+
+def measure_both(path: Polyline, window_m: float, walks: Sequence[Sequence[tuple[float, float]]]) -> BatchPathDistance:
+    """Each step's distance and closest arc length of every rover, the batch's against the scalar
+    tracker's."""
+    distance = BatchPathDistance(path, len(walks), window_m=window_m)
+    trackers = [PathTracker(path, window_m=window_m) for _ in walks]
+    for k in range(len(walks[0])):
+        points = [w[k] for w in walks]
+        got = distance.distance(arr([p[0] for p in points]), arr([p[1] for p in points]))
+        projections = [t.project(*p) for t, p in zip(trackers, points, strict=True)]
+        np.testing.assert_allclose(got, [abs(p.distance_m) for p in projections], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(distance.s_m, [p.s_m for p in projections], rtol=1e-12, atol=1e-12)
+    return distance
+
+
+def test_a_segment_that_comes_into_the_window_is_measured_as_soon_as_it_does() -> None:
+    # The path comes back to 5 cm above its own third segment; the 2.4 m window about the rover's
+    # last closest point leaves that return out until the rover has moved 20 cm on (forward) or
+    # back (the path reversed). Then the rover stays put: only the window's change sends it to
+    # the whole search, which finds the return 4 cm away (the rover's offset (-1.3, -0.9) from
+    # the return's start (3, 1), across its direction (-1.3, -0.95): 0.065 / |(1.3, 0.95)|).
+    points = [(0.0, 0.0), (1.0, 0.0), (2.0, 0.0), (3.0, 0.0), (3.0, 1.0), (1.7, 0.05)]
+    walk = [(1.5, 0.1), (1.7, 0.1), (1.7, 0.1)]
+    for path_points in (points, points[::-1]):
+        distance = measure_both(Polyline(path_points), 2.4, [walk])
+        assert distance.distance(arr([1.7]), arr([0.1]))[0] == pytest.approx(0.065 / math.hypot(1.3, 0.95), **EXACT)
+
+
+def test_a_point_equally_far_from_the_anchors_two_neighbours_takes_the_first() -> None:
+    # A U: anchored on its bottom, the rover moves up between the legs, 1 m from each: the first
+    # (the left leg, arc length 0.5) is its closest point, as in the scalar tracker.
+    u = Polyline([(0.0, 2.0), (0.0, 0.0), (2.0, 0.0), (2.0, 2.0)])
+    distance = measure_both(u, 100.0, [[(1.0, 0.3), (1.0, 1.5)]])
+    assert distance.s_m[0] == pytest.approx(0.5, **EXACT)
+
+
+def test_a_point_that_moved_just_past_half_the_margin_is_searched_in_full() -> None:
+    # Anchored on the bottom (0.2 m away), with the top 0.8 m away: a margin of 0.6 m. The rover
+    # moves straight up by 0.3 m and 0.2 picometres: the top is then 0.4 pm nearer than the
+    # bottom, which only a whole search finds (the anchored measure holds up to 0.3 m less 0.5 pm).
+    box = Polyline([(0.0, 0.0), (4.0, 0.0), (4.0, 1.0), (0.0, 1.0)])
+    distance = measure_both(box, 100.0, [[(2.0, 0.2), (2.0, 0.5 + 2e-13)]])
+    assert distance.s_m[0] == pytest.approx(4.0 + 1.0 + 2.0, **EXACT)  # on the top, halfway along
