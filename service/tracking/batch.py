@@ -818,9 +818,6 @@ class BatchPathDistance:
         counts = [len(q.lengths_m) for q in paths]
         self._ref_base = np.array([sum(counts[:i]) for i in range(len(paths))], dtype=np.int64)
         self._ref_top = self._ref_base + np.array(counts, dtype=np.int64) - 1
-        self._ref_shift = np.concatenate([[0.0], np.cumsum(np.array([q.length_m for q in paths]) + 1.0)[:-1]])
-        self._start_shifted = self._start + np.repeat(self._ref_shift, counts)
-        self._multi = len(paths) > 1
         self._which = np.zeros(n, dtype=np.int64) if which is None else np.asarray(which, dtype=np.int64)
         self.window_m = window_m
         self.s_m = np.zeros(n)
@@ -836,13 +833,6 @@ class BatchPathDistance:
         if not self._first:
             self._anchor, self._margin_m, self._moved_m = self._anchor[rows], self._margin_m[rows], self._moved_m[rows]
             self._span, self._x, self._y = self._span[rows], self._x[rows], self._y[rows]
-
-    def _segment_of(self, s_m: Array) -> IntArray:
-        if not self._multi:
-            return np.clip(np.searchsorted(self._start, s_m, side="right") - 1, 0, self._len.size - 1)
-        w = self._which
-        return _search_rows(self._start, self._start_shifted, s_m, self._ref_shift[w], self._ref_base[w],
-                            self._ref_top[w])
 
     def _distances_sq(self, x: Array, y: Array, index: IntArray) -> tuple[Array, Array]:
         """The squared distance of each row's point to the segments ``index`` (N, K), and where
