@@ -374,19 +374,14 @@ def test_the_closest_point_searched_over_the_whole_path_is_the_scalar_paths(name
 ZIGZAG = [(0.0, 0.0), (2.0, 0.0), (2.0, 1.0), (0.0, 1.0), (0.0, 2.0)]
 
 
-def test_a_rover_searches_only_its_own_segments_when_another_searches_more() -> None:
-    # Rover 0 keeps up with its desired point, rover 1 waits at the start: rover 0 searches its one
-    # segment while rover 1 searches three. Then rover 0 stands 10 cm beside the last segment,
-    # past its own: its closest point stays on its own segment (the end of the third), as the
-    # scalar path finds it, and so does the speed it is given.
-    def make() -> WaypointPath:
-        return WaypointPath(ZIGZAG, 1.0, 0.0, 0.8)
-
-    scalars, batched = [make(), make()], BatchWaypointPath(make(), 2)
+def _lead_one_rover_leave_the_other(scalars: list[WaypointPath], batched: BatchWaypointPath | BatchPlannedPath,
+                                    steps: int) -> None:
+    """Rover 0 rides on its desired point, rover 1 waits at the origin; at the last step rover 0
+    stands at (-0.1, 1.8). Every step, both batch rows are held to their scalar paths."""
     rover = (0.0, 0.0)
-    for k in range(40):
+    for k in range(steps):
         t = 0.1 * k
-        if k == 39:
+        if k == steps - 1:
             rover = (-0.1, 1.8)
         robots = [rover, (0.0, 0.0)]
         got = batched.sample(k, t, 0.0 if k == 0 else 0.1, arr([r[0] for r in robots]), arr([r[1] for r in robots]))
@@ -395,6 +390,18 @@ def test_a_rover_searches_only_its_own_segments_when_another_searches_more() -> 
         np.testing.assert_allclose(got.v_d, [w.v_d for w in wants], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(batched.s_robot_m, [s.s_robot_m for s in scalars], rtol=1e-12, atol=1e-12)
         rover = (float(got.x_m[0]), float(got.y_m[0]))  # on its desired point
+
+
+def test_a_rover_searches_only_its_own_segments_when_another_searches_more() -> None:
+    # Rover 0 keeps up with its desired point, rover 1 waits at the start: rover 0 searches its one
+    # segment while rover 1 searches three. Then rover 0 stands 10 cm beside the last segment,
+    # past its own: its closest point stays on its own segment (the end of the third), as the
+    # scalar path finds it, and so does the speed it is given.
+    def make() -> WaypointPath:
+        return WaypointPath(ZIGZAG, 1.0, 0.0, 0.8)
+
+    scalars = [make(), make()]
+    _lead_one_rover_leave_the_other(scalars, BatchWaypointPath(make(), 2), 40)
     assert 3.0 < scalars[0].s_d_m < 5.0  # the point on the third segment
     assert scalars[0].s_robot_m == pytest.approx(5.0, **EXACT)  # the third's end, not the fourth
 
@@ -406,19 +413,8 @@ def test_a_rover_on_the_planned_path_searches_only_its_own_pieces_when_another_s
     def make() -> PlannedWaypointPath:
         return planned(ZIGZAG, limits_of(0.5, 0.1, tolerance_m=0.1), free_lead_m=100.0, max_lead_m=200.0)
 
-    scalars, batched = [make(), make()], BatchPlannedPath(make(), 2)
-    rover = (0.0, 0.0)
-    for k in range(60):
-        t = 0.1 * k
-        if k == 59:
-            rover = (-0.1, 1.8)
-        robots = [rover, (0.0, 0.0)]
-        got = batched.sample(k, t, 0.0 if k == 0 else 0.1, arr([r[0] for r in robots]), arr([r[1] for r in robots]))
-        wants = [s.sample(t, Pose2D(r[0], r[1], 0.0)) for s, r in zip(scalars, robots, strict=True)]
-        np.testing.assert_allclose(got.x_m, [w.pose.x_m for w in wants], rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(got.v_d, [w.v_d for w in wants], rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(batched.s_robot_m, [s.s_robot_m for s in scalars], rtol=1e-12, atol=1e-12)
-        rover = (float(got.x_m[0]), float(got.y_m[0]))
+    scalars = [make(), make()]
+    _lead_one_rover_leave_the_other(scalars, BatchPlannedPath(make(), 2), 60)
     last_piece = scalars[0].pieces[-1]
     assert scalars[0].s_d_m < last_piece.s_start_m  # the point not yet on the last leg
     assert scalars[0].s_robot_m < last_piece.s_start_m  # nor the rover's closest point, 10 cm beside it
