@@ -61,11 +61,6 @@ FIRST_SAMPLE = 500
 #: what is left): each round's bound is the 48th best of every candidate run in full before it, so
 #: the bound tightens as the search goes and more of the later rounds stop early.
 ROUND_GROWTH = 3
-#: A corner tolerance with fewer candidates than this (the current config's own, when it is none of
-#: CORNER_TOLERANCES_M) runs in the lock step of the next larger one instead of one of its own: a lock
-#: step's cost per step is mostly fixed while it has few rows, and a larger tolerance's corner arcs,
-#: the wider, set the width of the corner searches anyway.
-SMALL_GROUP = 16
 OBJECTIVE = ("minimise the worst case, over the paths and the rover variations, of cross-track max + "
              "cross-track RMS against the path itself (a path that starts far off it counts for arrival and "
              "smoothness only); subject to: every run reaches its goal at rest, "
@@ -343,21 +338,20 @@ def _duration_s(path: TunePath, rover: Rover) -> float:
 
 def evaluate(rover: Rover, candidates: Candidates, paths: Sequence[TunePath], variation_set: Sequence[Variation],
              progress: Progress, stop: list[bool], references: dict[tuple[int, float], WaypointPath] | None = None,
-             all_at_once: bool = False, give_up_above_m: float = math.inf) -> tuple[Figures, bool, int]:
+             give_up_above_m: float = math.inf) -> tuple[Figures, bool, int]:
     """Every candidate on every path and variation; worst cases. One run per corner tolerance and
-    path, the variations stacked as rows of it (each row its own plant); the runs of one corner
-    tolerance advance in one lock step (:func:`sim.batch.run_batches`; a tolerance with few
-    candidates in the next one's), or all of them with ``all_at_once``. ``references`` keeps the
-    planned paths between calls (building one plans every corner; the batch only reads it). A
-    candidate stops, on every path of the lock step, once its cross-track error against one path is
-    above ``give_up_above_m`` (on the paths where it counts). Returns the figures, whether every run
-    finished (False when stopped: the tolerances done by then have their figures), and the
-    candidate-steps simulated."""
+    path, the variations stacked as rows of it (each row its own plant); all the runs advance in one
+    lock step (:func:`sim.batch.run_batches`: measured ~12 % less CPU than a lock step per tolerance,
+    whose fixed cost per step is paid once per lock step). ``references`` keeps the planned paths
+    between calls (building one plans every corner; the batch only reads it). A candidate stops, on
+    every path, once its cross-track error against one path is above ``give_up_above_m`` (on the
+    paths where it counts). Returns the figures, whether every run finished (False when stopped),
+    and the candidate-steps simulated."""
     figures = Figures.empty(candidates.n)
     steps_total = 0
     n_var = len(variation_set)
     references = {} if references is None else references
-    groups: list[list[tuple[Array, BatchRun, TunePath]]] = []
+    group_runs: list[tuple[Array, BatchRun, TunePath]] = []
     for tolerance in sorted(set(candidates.corner_tolerance_m.tolist())):
         rows = np.flatnonzero(candidates.corner_tolerance_m == tolerance)
         group = candidates.take(rows)
@@ -370,7 +364,6 @@ def evaluate(rover: Rover, candidates: Candidates, paths: Sequence[TunePath], va
             np.concatenate([getattr(p, name) for p in plants]) for name in (
                 "motor_time_constant_s", "max_wheel_speed_radps", "max_wheel_accel_radps2", "slip_fraction",
                 "slip_std", "encoder_counts_per_rev", "encoder_noise_rad", "seed")))
-        runs = []
         for index, path in enumerate(paths):
             key = (index, tolerance)
             if key not in references:
@@ -380,47 +373,25 @@ def evaluate(rover: Rover, candidates: Candidates, paths: Sequence[TunePath], va
                            goal_tolerance_m=rover.config.control.goal_tolerance_m, odometry=True,
                            give_up_above_m=math.inf if path.starts_off_path else give_up_above_m,
                            give_up_together=rows[stacked])
-            runs.append((rows, run, path))
-        groups.append(runs)
-    groups = [[run for group in groups for run in group]] if all_at_once else _with_small_ones_merged(groups)
-    for group_runs in groups:
-        if stop[0]:
-            return figures, False, steps_total
-        sizes = [(math.floor(run.duration_s / run.dt_s + 1e-9), run.gains.n) for _, run, _ in group_runs]
-        progress.label = ", ".join(sorted({p.name for _, _, p in group_runs}))[:28]
+            group_runs.append((rows, run, path))
+    if stop[0]:
+        return figures, False, steps_total
+    sizes = [(math.floor(run.duration_s / run.dt_s + 1e-9), run.gains.n) for _, run, _ in group_runs]
+    progress.label = ", ".join(sorted({p.name for _, _, p in group_runs}))[:28]
 
-        def on_progress(k: int, _total: int, sizes: list[tuple[int, int]] = sizes) -> None:
-            progress.update(sum(min(k, steps) * n for steps, n in sizes))
+    def on_progress(k: int, _total: int) -> None:
+        progress.update(sum(min(k, steps) * n for steps, n in sizes))
 
-        results = run_batches([run for _, run, _ in group_runs], on_progress=on_progress,
-                              should_stop=lambda: stop[0])
-        if stop[0]:
-            return figures, False, steps_total
-        for (rows, _, path), result in zip(group_runs, results, strict=True):
-            n = rows.size
-            for v in range(n_var):
-                figures.add(rows, _rows_of(result, slice(v * n, (v + 1) * n)), not path.starts_off_path)
-            steps_total += result.candidate_steps
-        progress.finish_batch(sum(steps * n for steps, n in sizes))
+    results = run_batches([run for _, run, _ in group_runs], on_progress=on_progress, should_stop=lambda: stop[0])
+    if stop[0]:
+        return figures, False, steps_total
+    for (rows, _, path), result in zip(group_runs, results, strict=True):
+        n = rows.size
+        for v in range(n_var):
+            figures.add(rows, _rows_of(result, slice(v * n, (v + 1) * n)), not path.starts_off_path)
+        steps_total += result.candidate_steps
+    progress.finish_batch(sum(steps * n for steps, n in sizes))
     return figures, True, steps_total
-
-
-def _with_small_ones_merged(groups: list[list[tuple[Array, BatchRun, TunePath]]]
-                            ) -> list[list[tuple[Array, BatchRun, TunePath]]]:
-    """The runs of each corner tolerance (in increasing order), those of a tolerance with fewer than
-    :data:`SMALL_GROUP` candidates joined to the next one's lock step (to the last one's at the end)."""
-    merged: list[list[tuple[Array, BatchRun, TunePath]]] = []
-    carried: list[tuple[Array, BatchRun, TunePath]] = []
-    for group in groups:
-        carried += group
-        if group[0][0].size >= SMALL_GROUP:
-            merged.append(carried)
-            carried = []
-    if carried and merged:
-        merged[-1] += carried
-    elif carried:
-        merged.append(carried)
-    return merged
 
 
 def _rows_of(result: BatchResult, rows: slice) -> BatchResult:
@@ -469,8 +440,6 @@ def tune(config: DaemonConfig, config_name: str, paths: Sequence[TunePath], n_ca
         # finalists are the same as with every candidate run to its end. The rest run in rounds,
         # each bounded by the 48th best of all run in full before it (a tighter bound, as good
         # candidates come in); a candidate stopped above a bound is above the final 48th best too.
-        # A round runs every path and corner tolerance in one lock step (measured: ~12 % less CPU
-        # than a lock step per tolerance, whose fixed cost per step is paid once per tolerance).
         stage1 = Figures.empty(candidates.n)
         done, steps1, complete1 = 0, 0, True
         while complete1 and done < candidates.n:
@@ -483,7 +452,7 @@ def tune(config: DaemonConfig, config_name: str, paths: Sequence[TunePath], n_ca
                 bound = float(ranked[STAGE2_CANDIDATES - 1]) if ranked.size >= STAGE2_CANDIDATES else math.inf
             rows = np.arange(done, min(candidates.n, done + size))
             figures_r, complete1, steps_r = evaluate(rover, candidates.take(rows), paths, variation_set[:1], progress,
-                                                     stop, references, all_at_once=True, give_up_above_m=bound)
+                                                     stop, references, give_up_above_m=bound)
             stage1.put(rows, figures_r)
             steps1 += steps_r
             done = int(rows[-1]) + 1
@@ -496,8 +465,7 @@ def tune(config: DaemonConfig, config_name: str, paths: Sequence[TunePath], n_ca
         steps2 = 0
         stage2: Figures | None = None
         if complete1:
-            stage2, complete2, steps2 = evaluate(rover, finalists, paths, variation_set, progress, stop, references,
-                                                 all_at_once=True)
+            stage2, complete2, steps2 = evaluate(rover, finalists, paths, variation_set, progress, stop, references)
             if not complete2:
                 stage2 = None
     finally:
