@@ -540,8 +540,10 @@ class OdriveCanLink(Link):
 
     def wheel_rad(self, side: str, motor_turns: float) -> float:
         """This axis's motor turns to wheel radians (forward positive)."""
-        axis = self._axes[side]
-        return motor_turns * (axis.config.direction / self.gear_ratio * 2.0 * math.pi)
+        return motor_turns * self._wheel_rad_per_turn(self._axes[side])
+
+    def _wheel_rad_per_turn(self, axis: _AxisRecord) -> float:
+        return axis.config.direction / self.gear_ratio * 2.0 * math.pi
 
     def send_to_axis(self, side: str, cmd_id: int, signals: Mapping[str, float]) -> bool:
         """Encode and send one command to an axis; never raises. True if it went out."""
@@ -824,7 +826,7 @@ class OdriveCanLink(Link):
 
     def _on_estimates(self, axis: _AxisRecord, signals: Mapping[str, float], t: float) -> None:
         self._counters["encoder_estimates"] += 1
-        to_wheel_rad = axis.config.direction / self.gear_ratio * 2.0 * math.pi  # as wheel_rad() does
+        to_wheel_rad = self._wheel_rad_per_turn(axis)
         pos_rad = signals["Pos_Estimate"] * to_wheel_rad
         vel_radps = signals["Vel_Estimate"] * to_wheel_rad
         axis.set_estimate(pos_rad, vel_radps, t)
