@@ -80,6 +80,11 @@ class RecorderFailure:
         return self.message
 
 
+def _is_log_time_ns(value: object) -> bool:
+    """An MCAP log time: an unsigned 64-bit integer of nanoseconds (not a bool)."""
+    return isinstance(value, int) and not isinstance(value, bool) and 0 <= value < 2**64
+
+
 class WriterThread:
     """The queue and the thread that empties it into the run's files."""
 
@@ -244,7 +249,7 @@ class WriterThread:
     def _handle(self, opened: OpenFile, item: Item) -> None:
         kind, topic, payload, log_time_ns, count = item
         try:
-            if isinstance(log_time_ns, bool) or not isinstance(log_time_ns, int) or not 0 <= log_time_ns < 2**64:
+            if not _is_log_time_ns(log_time_ns):
                 raise ValueError(f"log_time_ns={log_time_ns!r} is not an unsigned 64-bit nanosecond time")
             if kind == KIND_STEP:
                 encoded = channels.encoded_step_messages(payload, log_time_ns)
@@ -266,12 +271,10 @@ class WriterThread:
         refused and counted alone; the others are written."""
         good: list[Item] = []
         for item in batch:
-            log_time_ns = item[3]
-            if isinstance(log_time_ns, bool) or not isinstance(log_time_ns, int) or not 0 <= log_time_ns < 2**64:
-                self._reject(topic, item[4], ValueError(
-                    f"log_time_ns={log_time_ns!r} is not an unsigned 64-bit nanosecond time"))
-            else:
+            if _is_log_time_ns(item[3]):
                 good.append(item)
+            else:
+                self._handle(opened, item)  # refused and counted there, with the reason
         if not good:
             return
         try:
