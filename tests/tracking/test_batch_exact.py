@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import pytest
@@ -40,7 +40,7 @@ from service.tracking.kinematics import integrate_arc, twist_from_wheel_speeds, 
 from service.tracking.limits import RoverLimits, apply_limits
 from service.tracking.paths import Circle, Line, PlannedWaypointPath, TimeWarp, Trajectory, WaypointPath
 from service.tracking.predictor import PredictorParams, lagged_twist, predict_pose
-from service.tracking.speed_profile import ProfileLimits, braking_speed_mps
+from service.tracking.speed_profile import PathPiece, ProfileLimits, braking_speed_mps
 from service.tracking.types import Pose2D, Twist2D, WheelSpeeds, wrap_angle_rad
 
 EXACT = {"rel": 1e-12, "abs": 1e-12}
@@ -376,16 +376,12 @@ def test_each_candidate_on_a_planned_path_is_its_own_scalar_path(lead: tuple[flo
     assert states[-1][0][5] == 1.0
 
 
-def test_the_planned_path_finds_each_rovers_closest_point_as_the_scalar_path() -> None:
-    # With no lead allowed the desired point is the rover's closest point on the smoothed path.
-    # The rovers drive along the path into its corner, then scatter about it, near and far: each
-    # one's closest point (on the corner's curve or the legs) is the scalar path's.
-    def make() -> PlannedWaypointPath:
-        return PlannedWaypointPath(ELL, 1.0, 0.0, PLANNED_LIMITS, free_lead_m=0.0, max_lead_m=0.0)
-
+def _into_the_corner(make: Callable[[], PlannedWaypointPath], n: int
+                     ) -> tuple[PlannedWaypointPath, PlannedWaypointPath, BatchPlannedPath, PathPiece, int]:
+    """A scalar path and a batch of ``n`` rovers driven together along the smoothed path, 0.1 m a
+    step, 30 % into its corner's curve: ``(guide, scalar, batched, corner, steps taken)``."""
     guide, scalar = make(), make()
     corner = next(p for p in guide.pieces if p.kappa_radpm != 0.0)
-    n = 300
     batched = BatchPlannedPath(make(), n)
     k, s = 0, 0.0
     while s < corner.s_start_m + 0.3 * corner.length_m:
@@ -393,6 +389,18 @@ def test_the_planned_path_finds_each_rovers_closest_point_as_the_scalar_path() -
         scalar.sample(0.1 * k, pose)
         batched.sample(k, 0.1 * k, 0.0 if k == 0 else 0.1, np.full(n, pose.x_m), np.full(n, pose.y_m))
         k, s = k + 1, s + 0.1
+    return guide, scalar, batched, corner, k
+
+
+def test_the_planned_path_finds_each_rovers_closest_point_as_the_scalar_path() -> None:
+    # With no lead allowed the desired point is the rover's closest point on the smoothed path.
+    # The rovers drive along the path into its corner, then scatter about it, near and far: each
+    # one's closest point (on the corner's curve or the legs) is the scalar path's.
+    def make() -> PlannedWaypointPath:
+        return PlannedWaypointPath(ELL, 1.0, 0.0, PLANNED_LIMITS, free_lead_m=0.0, max_lead_m=0.0)
+
+    n = 300
+    guide, scalar, batched, corner, k = _into_the_corner(make, n)
     middle, _ = guide.smooth_pose_at(corner.s_start_m + 0.5 * corner.length_m)
     rng = np.random.default_rng(7)
     spread = np.repeat([0.02, 0.3, 3.0], n // 3)
@@ -506,16 +514,8 @@ def test_the_closest_point_on_a_corner_at_the_origin_is_the_scalar_one() -> None
     def make() -> PlannedWaypointPath:
         return PlannedWaypointPath(points, 1.0, 0.0, PLANNED_LIMITS, free_lead_m=0.0, max_lead_m=0.0)
 
-    guide, scalar = make(), make()
-    corner = next(p for p in guide.pieces if p.kappa_radpm != 0.0)
     n = 300
-    batched = BatchPlannedPath(make(), n)
-    k, s = 0, 0.0
-    while s < corner.s_start_m + 0.3 * corner.length_m:
-        pose, _ = guide.smooth_pose_at(s)
-        scalar.sample(0.1 * k, pose)
-        batched.sample(k, 0.1 * k, 0.0 if k == 0 else 0.1, np.full(n, pose.x_m), np.full(n, pose.y_m))
-        k, s = k + 1, s + 0.1
+    _, scalar, batched, _, k = _into_the_corner(make, n)
     rng = np.random.default_rng(11)
     spread = np.repeat([0.01, 0.1, 1.0], n // 3)
     px, py = rng.normal(0.0, spread), rng.normal(0.0, spread)
