@@ -855,8 +855,8 @@ class BatchPathDistance:
             first, last = self._ref_base[self._which], self._ref_top[self._which]
             full = np.ones(x.shape, dtype=bool)
             self._first = False
-            self._anchor, self._margin_m = first.copy(), np.zeros(x.shape)
-            self._moved_m, self._span = np.zeros(x.shape), np.stack([first, last], axis=1)
+            self._anchor, self._margin_m = first.copy(), np.zeros(len(x))
+            self._moved_m, self._span = np.zeros(len(x)), np.stack([first, last], axis=1)
         else:
             base, top = self._ref_base[self._which], self._ref_top[self._which]
             first = _settle(self._start, self.s_m - self.window_m, self._span[:, 0], base, top)
