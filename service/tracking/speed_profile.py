@@ -7,7 +7,9 @@ desired point. Equations (27)-(30) stay the control law; what they are given cha
 
 1. **The posture** (``P_d`` of (3), fed to (27)-(30)): each corner is replaced by a curve whose
    curvature ramps up linearly, holds, and ramps down (:func:`corner_piece`), the gentlest that
-   passes within ``corner_tolerance_m`` of the corner, so ``theta_d`` turns continuously.
+   passes within ``corner_tolerance_m`` of the corner, so ``theta_d`` turns continuously. A rover
+   with a turning radius (a car) whose tightest curve passes farther than that first swings wide
+   (:func:`counter_steer_rad`), as a driver does, to halve how far it cuts inside the corner.
 2. **The desired speed** (``v_r`` of (27)-(28)): the largest speed at which the rover can stay
    on the smoothed path, from its limits: through a corner, its turn rate, wheel speed and
    actuator lag (:func:`corner_speed_mps`), the curvature ramps long enough for the angular
@@ -31,7 +33,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -179,9 +181,12 @@ def corner_curvature(s_m: float, kappa_peak: float, transition_m: float, arc_m: 
     return kappa_peak * max(1.0 - (s_m - transition_m - arc_m) / transition_m, 0.0) if transition_m > 0.0 else 0.0
 
 
-def _corner_curve(turn_rad: float, kappa_peak: float, transition_m: float,
-                  samples: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64],
-                                         npt.NDArray[np.float64], float]:
+#: A corner's curve sampled from its entry: ``xs, ys, thetas, kappas`` and the step ``ds``.
+CurveSamples = tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64],
+                     npt.NDArray[np.float64], float]
+
+
+def _corner_curve(turn_rad: float, kappa_peak: float, transition_m: float, samples: int) -> CurveSamples:
     """:func:`integrate_corner` over numpy arrays: the same sums, in the same order."""
     turn = abs(turn_rad)
     transition_m = min(transition_m, turn / kappa_peak)
@@ -196,6 +201,14 @@ def _corner_curve(turn_rad: float, kappa_peak: float, transition_m: float,
         return np.where(s_m < transition_m, kappa_peak * s_m / transition_m,
                         np.where(s_m <= transition_m + arc_m, kappa_peak, down))
 
+    return _integrate_curvature(curvature, sign, ds, samples)
+
+
+def _integrate_curvature(curvature: Callable[[npt.NDArray[np.float64]], npt.NDArray[np.float64]], sign: float,
+                         ds: float, samples: int) -> CurveSamples:
+    """The curve from the origin at heading 0 whose curvature ``s`` along it is ``sign curvature(s)``
+    (0 at its start): ``xs, ys, thetas, kappas`` every ``ds``, and ``ds``; the heading summed step
+    by step, the position at each step's mid-heading."""
     k = np.arange(1, samples + 1, dtype=np.float64)
     k_mid = sign * curvature((k - 0.5) * ds)
     thetas = np.concatenate(([0.0], np.cumsum(k_mid * ds)))
@@ -204,6 +217,97 @@ def _corner_curve(turn_rad: float, kappa_peak: float, transition_m: float,
     ys = np.concatenate(([0.0], np.cumsum(ds * np.sin(theta_mid))))
     kappas = np.concatenate(([0.0], sign * curvature(k * ds)))
     return xs, ys, thetas, kappas, ds
+
+
+def counter_steer_knots(turn_rad: float, kappa_peak: float, transition_m: float,
+                        counter_rad: float) -> tuple[list[float], list[float]]:
+    """A counter-steered corner's curvature, positive towards the turn, as ``(s, kappa)`` knots
+    joined by straight lines: it turns away by ``counter_rad``, towards the turn by
+    ``|turn| + 2 counter_rad``, away by ``counter_rad`` again, every level at most ``kappa_peak``
+    and every change at the slope ``kappa_peak / transition_m`` of a plain corner's ramps (so it
+    asks no more angular acceleration). A turn too small to reach a level peaks lower (a
+    triangle of the same area). Symmetric in ``s``: the curve is its own mirror image about the
+    corner's bisector. With ``counter_rad = 0`` it is :func:`corner_curvature`'s corner."""
+    slope = kappa_peak / transition_m
+    away = min(kappa_peak, math.sqrt(counter_rad * slope))  # its area: away^2 / slope (+ away hold)
+    hold_away = (counter_rad - away * away / slope) / away if away == kappa_peak else 0.0
+    towards_area = abs(turn_rad) + 2.0 * counter_rad
+    towards = min(kappa_peak, math.sqrt(towards_area * slope))
+    hold_towards = max(towards_area - towards * towards / slope, 0.0) / towards
+    s, kappa = [0.0], [0.0]
+    for length, level in ([(away / slope, -away), (hold_away, -away)] if away > 0.0 else []) + [
+            ((away + towards) / slope, towards), (hold_towards, towards), ((away + towards) / slope, -away)] + (
+            [(hold_away, -away), (away / slope, 0.0)] if away > 0.0 else []):
+        s.append(s[-1] + length)
+        kappa.append(level)
+    return s, kappa
+
+
+def counter_steered_curve(turn_rad: float, kappa_peak: float, transition_m: float, counter_rad: float,
+                          ds_max_m: float, samples_min: int = 200) -> CurveSamples:
+    """:func:`counter_steer_knots`' curve from its entry (origin, heading 0), as
+    :func:`_integrate_curvature` gives it: at least ``samples_min`` steps of at most ``ds_max_m``."""
+    knots_s, knots_kappa = counter_steer_knots(turn_rad, kappa_peak, transition_m, counter_rad)
+    length = knots_s[-1]
+    samples = min(max(samples_min, int(length / ds_max_m) + 1), 5000)
+
+    def curvature(s_m: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        return np.interp(s_m, knots_s, knots_kappa)
+
+    return _integrate_curvature(curvature, 1.0 if turn_rad > 0.0 else -1.0, length / samples, samples)
+
+
+def corner_cross_track_m(turn_rad: float, xs: npt.NDArray[np.float64], ys: npt.NDArray[np.float64]) -> tuple[float,
+                                                                                                            float]:
+    """``(T, cross-track)``: how far before the vertex a corner's curve (from the origin along
+    ``y = 0``, ending on the outgoing leg) starts, and the farthest it passes from the two legs
+    (each point's distance to the nearer leg, as the cross-track against the polyline)."""
+    vx = float(xs[-1] - ys[-1] / math.tan(turn_rad))
+    dx = xs - vx
+    to_vertex = np.hypot(dx, ys)
+    incoming = np.where(dx <= 0.0, np.abs(ys), to_vertex)
+    c, s = math.cos(turn_rad), math.sin(turn_rad)
+    outgoing = np.where(dx * c + ys * s >= 0.0, np.abs(ys * c - dx * s), to_vertex)
+    return vx, float(np.max(np.minimum(incoming, outgoing)))
+
+
+#: The golden ratio's conjugate, ``(sqrt 5 - 1) / 2``: how a golden-section search shrinks its bracket.
+GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+def counter_steer_rad(turn_rad: float, kappa_peak: float, room_m: float, limits: ProfileLimits) -> float:
+    """How far a corner turned at the curvature limit ``kappa_peak`` first turns away from it.
+
+    0 where its plain curve passes within ``corner_tolerance_m`` of the vertex, or needs more than
+    the ``room_m`` before it. Otherwise the angle, within ``[0, 90 deg]`` and the room, that
+    passes nearest the two legs (:func:`corner_cross_track_m`): swinging wide first moves the
+    curve outwards, so it cuts less inside and swings more outside (for a 90-degree corner at the
+    car's limit, half the plain curve's cut at about 13 degrees). Golden-section search on that
+    cross-track, which falls and then rises with the angle."""
+    transition = transition_length_m(kappa_peak, corner_speed_mps(kappa_peak, limits), limits)
+    start_m, deviation = corner_fit_of(turn_rad, kappa_peak, transition, 200)
+    if deviation <= limits.corner_tolerance_m or start_m > room_m:
+        return 0.0
+
+    def cross_track_m(counter_rad: float) -> float:
+        xs, ys, _, _, _ = counter_steered_curve(turn_rad, kappa_peak, transition, counter_rad, math.inf)
+        start_m, worst_m = corner_cross_track_m(turn_rad, xs, ys)
+        return worst_m if start_m <= room_m else math.inf
+
+    lo, hi = 0.0, math.pi / 2.0
+    a, b = hi - GOLDEN * (hi - lo), lo + GOLDEN * (hi - lo)
+    fa, fb = cross_track_m(a), cross_track_m(b)
+    for _ in range(30):
+        if fa <= fb:
+            hi, b, fb = b, a, fa
+            a = hi - GOLDEN * (hi - lo)
+            fa = cross_track_m(a)
+        else:
+            lo, a, fa = a, b, fb
+            b = lo + GOLDEN * (hi - lo)
+            fb = cross_track_m(b)
+    best = 0.5 * (lo + hi)
+    return best if cross_track_m(best) < cross_track_m(0.0) else 0.0
 
 
 def integrate_corner(turn_rad: float, kappa_peak: float, transition_m: float,
@@ -273,7 +377,8 @@ def corner_piece(turn_rad: float, room_m: float, limits: ProfileLimits) -> tuple
     ``corner_tolerance_m`` of the vertex and starts no more than ``room_m`` before it. Bisection
     on the peak curvature: both the deviation and the room taken shrink as it grows. The peak is
     at most ``max_curvature_radpm``: a rover that cannot turn tighter passes farther from the
-    vertex than the tolerance (the tightest curve it can drive).
+    vertex than the tolerance, and then swings wide first (:func:`counter_steer_rad`) to pass as
+    near the two legs as its curvature lets it.
     Returns ``kappa_peak, T, speed, xs, ys, thetas, kappas, ds``."""
     def fit(kappa: float, samples: int) -> tuple[float, float, float, tuple[list[float], list[float], list[float],
                                                                               list[float], float]]:
@@ -294,6 +399,12 @@ def corner_piece(turn_rad: float, room_m: float, limits: ProfileLimits) -> tuple
         else:
             lo = mid
     kappa = math.exp(hi)
+    counter = counter_steer_rad(turn_rad, kappa, room_m, limits) if math.isfinite(limits.max_curvature_radpm) else 0.0
+    if counter > 0.0:
+        speed = corner_speed_mps(kappa, limits)
+        wide = counter_steered_curve(turn_rad, kappa, transition_length_m(kappa, speed, limits), counter, 0.005)
+        T, _ = corner_cross_track_m(turn_rad, wide[0], wide[1])
+        return kappa, T, speed, wide[0].tolist(), wide[1].tolist(), wide[2].tolist(), wide[3].tolist(), wide[4]
     samples = max(200, int(abs(turn_rad) / kappa / 0.005) + 1)
     T, _, speed, (xs, ys, thetas, kappas, ds) = fit(kappa, min(samples, 5000))
     return kappa, T, speed, xs, ys, thetas, kappas, ds

@@ -1,0 +1,183 @@
+"""A car's corners: where its tightest curve cuts a corner by more than the tolerance, it swings
+wide first, so that it passes as near the two legs as its curvature lets it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from service.tracking.geometry import PathTracker, Polyline
+from service.tracking.limits import RoverLimits
+from service.tracking.paths import PlannedWaypointPath
+from service.tracking.speed_profile import (
+    CornerPiece,
+    ProfileLimits,
+    corner_cross_track_m,
+    corner_speed_mps,
+    counter_steer_knots,
+    counter_steer_rad,
+    counter_steered_curve,
+    integrate_corner,
+    piece_speed_cap_mps,
+    transition_length_m,
+)
+
+CAR = RoverLimits(max_speed_mps=1.5, max_turn_rate_radps=1.5, max_wheel_speed_radps=20.0, max_accel_mps2=1.0,
+                  max_ang_accel_radps2=2.0, min_turn_radius_m=0.9)
+CAR_PROFILE = ProfileLimits.from_rover(CAR, 1.0, actuator_lag_s=0.23, corner_tolerance_m=0.1)
+KAPPA = CAR_PROFILE.max_curvature_radpm
+TRANSITION_M = transition_length_m(KAPPA, corner_speed_mps(KAPPA, CAR_PROFILE), CAR_PROFILE)
+
+
+def _trapezoid_area(s: list[float], kappa: list[float]) -> float:
+    return sum(0.5 * (k0 + k1) * (s1 - s0) for s0, s1, k0, k1 in zip(s, s[1:], kappa, kappa[1:], strict=False))
+
+
+def _away_area(s: list[float], kappa: list[float]) -> float:
+    """The area of the curvature's part below zero (how far it turns away), segment by segment."""
+    area = 0.0
+    for s0, s1, k0, k1 in zip(s, s[1:], kappa, kappa[1:], strict=False):
+        if k0 <= 0.0 and k1 <= 0.0:
+            area -= 0.5 * (k0 + k1) * (s1 - s0)
+        elif k0 < 0.0 or k1 < 0.0:  # crosses zero: the triangle on the negative side
+            negative = min(k0, k1)
+            area -= 0.5 * negative * (s1 - s0) * negative / (negative - max(k0, k1))
+    return area
+
+
+def _path_cross_track_max_m(points: list[tuple[float, float]], path: PlannedWaypointPath) -> float:
+    """Every 5 mm of the planned path, its distance to the polyline."""
+    follower = PathTracker(Polyline(points))
+    worst = 0.0
+    for piece in path.pieces:
+        for along in np.linspace(0.0, piece.length_m, max(2, int(piece.length_m / 0.005))):
+            x, y, _ = piece.pose_at(float(along))
+            worst = max(worst, abs(follower.project(x, y).distance_m))
+    return worst
+
+
+@pytest.mark.parametrize("counter_deg", [0.0, 0.5, 5.0, 13.0, 40.0, 90.0])
+@pytest.mark.parametrize("turn_deg", [20.0, 90.0, -135.0])
+def test_the_knots_turn_by_the_corner_and_change_curvature_no_faster_than_a_plain_corner(turn_deg: float,
+                                                                                      counter_deg: float) -> None:
+    turn, counter = math.radians(turn_deg), math.radians(counter_deg)
+    s, kappa = counter_steer_knots(turn, KAPPA, TRANSITION_M, counter)
+    # The signed turn: away by the counter angle, twice, towards by the rest; in all, the corner.
+    assert _trapezoid_area(s, kappa) == pytest.approx(abs(turn), abs=1e-12)
+    if counter > 0.0:
+        assert min(kappa) < 0.0
+        assert _away_area(s, kappa) == pytest.approx(2.0 * counter, rel=1e-9)
+    else:
+        assert min(kappa) == 0.0
+    assert max(abs(k) for k in kappa) <= KAPPA * (1 + 1e-12)
+    slopes = [abs(k1 - k0) / (s1 - s0) for s0, s1, k0, k1 in zip(s, s[1:], kappa, kappa[1:], strict=False)
+              if s1 > s0]
+    assert max(slopes) <= KAPPA / TRANSITION_M * (1 + 1e-9)
+    # Symmetric: read backwards, the same curvature.
+    assert kappa == pytest.approx(kappa[::-1], abs=1e-12)
+    assert [s[-1] - x for x in s[::-1]] == pytest.approx(s, abs=1e-12)
+    assert kappa[0] == kappa[-1] == 0.0
+
+
+def test_with_no_counter_steer_the_curve_is_the_plain_corner() -> None:
+    turn = math.radians(90.0)
+    xs, ys, thetas, kappas, _ = counter_steered_curve(turn, KAPPA, TRANSITION_M, 0.0, math.inf, samples_min=400)
+    plain = integrate_corner(turn, KAPPA, TRANSITION_M, 400)
+    assert xs.tolist() == pytest.approx(plain[0], abs=1e-9)
+    assert ys.tolist() == pytest.approx(plain[1], abs=1e-9)
+    assert thetas.tolist() == pytest.approx(plain[2], abs=1e-9)
+    assert kappas.tolist() == pytest.approx(plain[3], abs=1e-9)
+
+
+def test_the_cross_track_of_a_curve_is_its_distance_to_the_nearer_leg() -> None:
+    turn = math.radians(90.0)
+    # The legs: y = 0 up to the vertex (2.1, 0), then x = 2.1 upwards. Points inside, outside, past the ends.
+    xs = np.array([0.0, 1.5, 1.8, 2.3, 2.0, 2.1])
+    ys = np.array([0.0, 0.1, 0.3, -0.2, 0.5, 3.0])
+    start, worst = corner_cross_track_m(turn, xs, ys)
+    assert start == pytest.approx(2.1)  # the last point fixes the outgoing leg (x = 2.1), so the vertex
+    distances = [min(abs(y) if x <= 2.1 else math.hypot(x - 2.1, y), abs(x - 2.1) if y >= 0 else math.hypot(x - 2.1, y))
+                 for x, y in zip(xs, ys, strict=True)]
+    assert worst == pytest.approx(max(distances))
+
+
+def test_the_car_swings_wide_and_cuts_a_right_angle_by_half() -> None:
+    points = [(0.0, 0.0), (15.0, 0.0), (15.0, 10.0)]
+    plain_curve = integrate_corner(math.pi / 2, KAPPA, TRANSITION_M, 400)
+    _, plain_cross_track = corner_cross_track_m(math.pi / 2, np.array(plain_curve[0]), np.array(plain_curve[1]))
+    path = PlannedWaypointPath(points, 1.0, 0.5, CAR_PROFILE)
+    corner = next(p for p in path.pieces if isinstance(p, CornerPiece))
+    planned = _path_cross_track_max_m(points, path)
+    assert plain_cross_track > 0.3  # the tightest plain curve at 1.125 m: about 0.34 m inside
+    assert planned <= 0.52 * plain_cross_track
+    # It first turns away from the corner (left, in NED), never tighter than the car can, and no slower.
+    assert min(corner.kappas) < 0.0 < max(corner.kappas)
+    assert max(abs(k) for k in corner.kappas) <= KAPPA * (1 + 1e-12)
+    # Its ramps are as steep as a plain corner's, so its speed is the plain corner's.
+    ramp_cap = math.sqrt(CAR_PROFILE.max_ang_accel_radps2 * TRANSITION_M / KAPPA)
+    assert piece_speed_cap_mps(corner, CAR_PROFILE) == pytest.approx(min(corner_speed_mps(KAPPA, CAR_PROFILE),
+                                                                         ramp_cap), rel=1e-3)
+    # The path is continuous in position and heading where the corner meets its legs.
+    for before, after in zip(path.pieces, path.pieces[1:], strict=False):
+        end, start = before.pose_at(before.length_m), after.pose_at(0.0)
+        assert math.hypot(end[0] - start[0], end[1] - start[1]) < 1e-4  # (the curve summed in 5 mm steps)
+        assert abs(math.remainder(end[2] - start[2], 2 * math.pi)) < 1e-5
+
+
+@pytest.mark.parametrize("turn_deg", [45.0, 90.0, -90.0, 120.0, 160.0])
+def test_the_counter_steer_found_is_the_best_angle(turn_deg: float) -> None:
+    turn = math.radians(turn_deg)
+    counter = counter_steer_rad(turn, KAPPA, 100.0, CAR_PROFILE)
+
+    def cross_track(angle: float) -> float:
+        xs, ys, _, _, _ = counter_steered_curve(turn, KAPPA, TRANSITION_M, angle, math.inf)
+        return corner_cross_track_m(turn, xs, ys)[1]
+
+    assert counter > 0.0
+    scan = min(cross_track(math.radians(a)) for a in np.arange(0.0, 90.01, 0.25))
+    assert cross_track(counter) <= scan + 1e-4
+    assert cross_track(counter) < 0.6 * cross_track(0.0)
+
+
+def test_no_counter_steer_where_the_tightest_curve_keeps_to_the_tolerance_or_the_room_is_short() -> None:
+    gentle = math.radians(10.0)  # the car's curve passes within 0.1 m of a 10-degree corner
+    assert counter_steer_rad(gentle, KAPPA, 100.0, CAR_PROFILE) == 0.0
+    assert counter_steer_rad(math.pi / 2, KAPPA, 0.5, CAR_PROFILE) == 0.0  # not even the plain curve fits
+    # A short leg: the wide curve starts no farther before the vertex than there is room.
+    unlimited = counter_steered_curve(math.pi / 2, KAPPA, TRANSITION_M,
+                                      counter_steer_rad(math.pi / 2, KAPPA, 100.0, CAR_PROFILE), math.inf)
+    start_unlimited, _ = corner_cross_track_m(math.pi / 2, unlimited[0], unlimited[1])
+    room = 0.5 * (start_unlimited + 1.45)
+    squeezed = counter_steer_rad(math.pi / 2, KAPPA, room, CAR_PROFILE)
+    assert squeezed > 0.0
+    curve = counter_steered_curve(math.pi / 2, KAPPA, TRANSITION_M, squeezed, math.inf)
+    assert corner_cross_track_m(math.pi / 2, curve[0], curve[1])[0] <= room
+
+
+def test_a_rover_that_turns_on_the_spot_never_swings_wide() -> None:
+    skid = ProfileLimits.from_rover(RoverLimits(max_speed_mps=1.5, max_turn_rate_radps=1.5, max_wheel_speed_radps=20.0,
+                                                max_accel_mps2=1.0, max_ang_accel_radps2=2.0), 1.0, 0.23, 0.1)
+    path = PlannedWaypointPath([(0.0, 0.0), (15.0, 0.0), (15.0, 10.0), (0.0, 10.0)], 1.0, 0.5, skid)
+    corners = [p for p in path.pieces if isinstance(p, CornerPiece)]
+    assert len(corners) == 2
+    assert all(min(k * math.copysign(1.0, c.kappa_radpm) for k in c.kappas) >= 0.0 for c in corners)
+
+
+def test_every_corner_of_a_zigzag_is_cut_less_than_its_plain_curve_and_by_half_where_there_is_room() -> None:
+    points = [(0.0, 0.0), (8.0, 0.0), (8.0, 6.0), (14.0, 1.0), (20.0, 9.0), (12.0, 12.0)]
+    polyline, path = Polyline(points), PlannedWaypointPath(points, 1.0, 0.5, CAR_PROFILE)
+    follower = PathTracker(polyline)
+    corners = [p for p in path.pieces if isinstance(p, CornerPiece)]
+    ratios = []
+    for i, corner in enumerate(corners, start=1):
+        turn = math.remainder(polyline.headings_rad[i] - polyline.headings_rad[i - 1], 2 * math.pi)
+        curve = integrate_corner(turn, KAPPA, TRANSITION_M, 400)
+        _, plain = corner_cross_track_m(turn, np.array(curve[0]), np.array(curve[1]))
+        planned = max(abs(follower.project(x, y).distance_m) for x, y in zip(corner.xs, corner.ys, strict=True))
+        ratios.append(planned / plain)
+    assert len(ratios) == 4
+    assert max(ratios) < 1.0
+    # The 130-degree corner between two short legs has about 3 m before it: it can swing only a little wide.
+    assert [r < 0.55 for r in ratios] == [True, False, True, True], ratios
