@@ -288,8 +288,28 @@ def fly_auto(sitl: Sitl, name: str) -> dict[str, float]:
     return figures
 
 
-def test_the_same_mission_in_auto_for_comparison(sitl: Sitl) -> None:
-    fly_auto(sitl, "auto")
+def assert_at_least_as_tight_as_auto(guided: dict[str, float], auto: dict[str, float]) -> None:
+    """The daemon's promise against the autopilot's own navigation on the same mission: a path
+    followed at least as tightly (cross-track max and RMS), ending nearer the goal."""
+    for key in ("cross_track_max_m", "cross_track_rms_m", "rest_distance_m"):
+        assert guided[key] <= auto[key], (f"GUIDED (neurotrack) {key} {guided[key]:.3f} m against AUTO's "
+                                          f"{auto[key]:.3f} m", guided, auto)
+
+
+def test_the_same_mission_in_auto_for_comparison(sitl: Sitl, tmp_path: Path) -> None:
+    auto = fly_auto(sitl, "auto")
+    if "guided" not in _results:  # run on its own: fly GUIDED too, on a fresh autopilot
+        sitl.stop()
+        (tmp_path / "guided").mkdir()
+        fresh = start_sitl(tmp_path / "guided")
+        try:
+            summary, track, t0, _, start_ne = run_guided(fresh, guided_config(fresh))
+            assert summary.exit_code == 0, (summary.ended_by, summary.failsafes)
+            begin, end = tracking_window(track, t0)
+            print_figures("guided", path_figures(track, start_ne, begin, end))
+        finally:
+            fresh.stop()
+    assert_at_least_as_tight_as_auto(_results["guided"], auto)
 
 
 async def in_guided(watcher: Watcher) -> None:
@@ -413,7 +433,7 @@ def _print_comparison(capsys: pytest.CaptureFixture[str]) -> Any:
 CAR_ROVER = {"actuator_lag_s": 0.23, "min_turn_radius_m": 0.9}
 
 
-def test_the_car_model_flies_the_mission_in_guided_to_rest(tmp_path: Path) -> None:
+def fly_the_car_in_guided(tmp_path: Path) -> dict[str, float]:
     (tmp_path / "car").mkdir()
     car = start_sitl(tmp_path / "car", model="rover")
     try:
@@ -425,14 +445,23 @@ def test_the_car_model_flies_the_mission_in_guided_to_rest(tmp_path: Path) -> No
         figures = path_figures(track, start_ne, begin, end)
         print_figures("guided-car", figures)
         assert figures["rest_distance_m"] < config.control.goal_tolerance_m + 0.05
+        return figures
     finally:
         car.stop()
+
+
+def test_the_car_model_flies_the_mission_in_guided_to_rest(tmp_path: Path) -> None:
+    fly_the_car_in_guided(tmp_path)
 
 
 def test_the_same_mission_in_auto_on_the_car_for_comparison(tmp_path: Path) -> None:
-    (tmp_path / "car").mkdir()
-    car = start_sitl(tmp_path / "car", model="rover")
+    """A car cannot turn tighter than its radius: the planned corner swings wide first, so the car
+    cuts the corner less than AUTO swings past it."""
+    (tmp_path / "auto").mkdir()
+    car = start_sitl(tmp_path / "auto", model="rover")
     try:
-        fly_auto(car, "auto-car")
+        auto = fly_auto(car, "auto-car")
     finally:
         car.stop()
+    guided = _results.get("guided-car") or fly_the_car_in_guided(tmp_path)  # run on its own: fly GUIDED too
+    assert_at_least_as_tight_as_auto(guided, auto)
