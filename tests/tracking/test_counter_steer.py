@@ -119,11 +119,15 @@ def test_the_car_swings_wide_and_cuts_a_right_angle_by_half() -> None:
     ramp_cap = math.sqrt(CAR_PROFILE.max_ang_accel_radps2 * TRANSITION_M / KAPPA)
     assert piece_speed_cap_mps(corner, CAR_PROFILE) == pytest.approx(min(corner_speed_mps(KAPPA, CAR_PROFILE),
                                                                          ramp_cap), rel=1e-3)
-    # The path is continuous in position and heading where the corner meets its legs.
+    _assert_continuous(path)
+
+
+def _assert_continuous(path: PlannedWaypointPath) -> None:
+    """Continuous in position and heading where each piece meets the next (no two corners overlap)."""
     for before, after in zip(path.pieces, path.pieces[1:], strict=False):
         end, start = before.pose_at(before.length_m), after.pose_at(0.0)
         assert math.hypot(end[0] - start[0], end[1] - start[1]) < 1e-4  # (the curve summed in 5 mm steps)
-        assert abs(math.remainder(end[2] - start[2], 2 * math.pi)) < 1e-5
+        assert abs(math.remainder(end[2] - start[2], 2 * math.pi)) < 1e-4  # (5 mm steps across its knots)
 
 
 @pytest.mark.parametrize("turn_deg", [45.0, 90.0, -90.0, 120.0, 160.0])
@@ -165,7 +169,7 @@ def test_a_rover_that_turns_on_the_spot_never_swings_wide() -> None:
     assert all(min(k * math.copysign(1.0, c.kappa_radpm) for k in c.kappas) >= 0.0 for c in corners)
 
 
-def test_every_corner_of_a_zigzag_is_cut_less_than_its_plain_curve_and_by_half_where_there_is_room() -> None:
+def test_every_corner_of_a_zigzag_is_cut_about_half_as_much_as_by_its_plain_curve() -> None:
     points = [(0.0, 0.0), (8.0, 0.0), (8.0, 6.0), (14.0, 1.0), (20.0, 9.0), (12.0, 12.0)]
     polyline, path = Polyline(points), PlannedWaypointPath(points, 1.0, 0.5, CAR_PROFILE)
     follower = PathTracker(polyline)
@@ -178,6 +182,7 @@ def test_every_corner_of_a_zigzag_is_cut_less_than_its_plain_curve_and_by_half_w
         planned = max(abs(follower.project(x, y).distance_m) for x, y in zip(corner.xs, corner.ys, strict=True))
         ratios.append(planned / plain)
     assert len(ratios) == 4
-    assert max(ratios) < 1.0
-    # The 130-degree corner between two short legs has about 3 m before it: it can swing only a little wide.
-    assert [r < 0.55 for r in ratios] == [True, False, True, True], ratios
+    # The 130-degree corner between two short legs (6 and 7.8 m) needs more than half of each:
+    # it takes what its neighbours leave.
+    assert max(ratios) < 0.55, ratios
+    _assert_continuous(path)
