@@ -416,7 +416,7 @@ PathPiece = Piece | CornerPiece
 def smoothed_pieces(polyline: Polyline, limits: ProfileLimits) -> list[PathPiece]:
     """The polyline with each corner replaced by its curve (:func:`corner_piece`); an inner leg
     is shared between its two corners, the first and last legs belong to their one corner; a
-    corner that swings wide then takes what its neighbours leave."""
+    corner at the curvature limit then takes what its neighbours leave."""
     points, headings, lengths = polyline.points, polyline.headings_rad, polyline.lengths_m
     n_legs = len(lengths)
     turns = [wrap_angle_rad(headings[i] - headings[i - 1]) for i in range(1, n_legs)]
@@ -426,10 +426,10 @@ def smoothed_pieces(polyline: Polyline, limits: ProfileLimits) -> list[PathPiece
         room_out = lengths[i] * (1.0 if i == n_legs - 1 else 0.5)
         corners.append(corner_piece(turn, min(room_in, room_out) * 0.999, limits) if abs(turn) > 1e-6 else None)
     tangents = [0.0 if c is None else c[1] for c in corners]
-    # A corner that swings wide may want more than half a shared leg: each in turn takes what its
-    # neighbours leave of the legs it shares (their starts as they stand then), so none overlap.
+    # A corner at the curvature limit may want more than half a shared leg to swing wide: each in
+    # turn takes what its neighbours leave of the legs it shares (their starts as they stand then).
     for index, corner in enumerate(corners):
-        if corner is None or min(k * math.copysign(1.0, turns[index]) for k in corner[6]) >= 0.0:
+        if corner is None or corner[0] < limits.max_curvature_radpm * (1.0 - 1e-9):
             continue
         before = tangents[index - 1] if index > 0 else 0.0
         after = tangents[index + 1] if index + 1 < len(corners) else 0.0

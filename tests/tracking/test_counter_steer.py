@@ -169,8 +169,13 @@ def test_a_rover_that_turns_on_the_spot_never_swings_wide() -> None:
     assert all(min(k * math.copysign(1.0, c.kappa_radpm) for k in c.kappas) >= 0.0 for c in corners)
 
 
-def test_every_corner_of_a_zigzag_is_cut_about_half_as_much_as_by_its_plain_curve() -> None:
-    points = [(0.0, 0.0), (8.0, 0.0), (8.0, 6.0), (14.0, 1.0), (20.0, 9.0), (12.0, 12.0)]
+@pytest.mark.parametrize("points", [
+    [(0.0, 0.0), (8.0, 0.0), (8.0, 6.0), (14.0, 1.0), (20.0, 9.0), (12.0, 12.0)],
+    # A 135-degree corner whose plain curve alone needs more than half its 6 m leg in.
+    [(0.0, 0.0), (10.0, 0.0), (10.0, 6.0), (16.0, 0.0), (22.0, 6.0), (22.0, 12.0)],
+])
+def test_every_corner_of_a_zigzag_is_cut_about_half_as_much_as_by_its_plain_curve(
+        points: list[tuple[float, float]]) -> None:
     polyline, path = Polyline(points), PlannedWaypointPath(points, 1.0, 0.5, CAR_PROFILE)
     follower = PathTracker(polyline)
     corners = [p for p in path.pieces if isinstance(p, CornerPiece)]
@@ -182,7 +187,7 @@ def test_every_corner_of_a_zigzag_is_cut_about_half_as_much_as_by_its_plain_curv
         planned = max(abs(follower.project(x, y).distance_m) for x, y in zip(corner.xs, corner.ys, strict=True))
         ratios.append(planned / plain)
     assert len(ratios) == 4
-    # The 130-degree corner between two short legs (6 and 7.8 m) needs more than half of each:
-    # it takes what its neighbours leave.
+    # The 130- and 135-degree corners on 6 m legs need more than half of them: they take what
+    # their neighbours leave.
     assert max(ratios) < 0.55, ratios
     _assert_continuous(path)
