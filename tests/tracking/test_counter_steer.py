@@ -103,6 +103,21 @@ def test_the_cross_track_of_a_curve_is_its_distance_to_the_nearer_leg() -> None:
     assert worst == pytest.approx(max(distances))
 
 
+def test_the_cross_track_at_an_oblique_corner_measures_to_the_outgoing_leg_through_the_last_point() -> None:
+    turn = math.radians(-50.0)
+    c, s = math.cos(turn), math.sin(turn)
+    vertex = 3.0
+    # Along the outgoing leg from (3, 0); beside it (0.2 m to its left and right); before the vertex.
+    on_leg = [(vertex + d * c, d * s) for d in (1.0, 2.0, 3.0)]
+    beside = [(vertex + 1.5 * c - 0.2 * s, 1.5 * s + 0.2 * c), (vertex + 1.5 * c + 0.3 * s, 1.5 * s - 0.3 * c)]
+    before = [(1.0, 0.15), (2.9, -0.25)]
+    points = before + beside + on_leg
+    xs, ys = np.array([x for x, _ in points]), np.array([y for _, y in points])
+    start, worst = corner_cross_track_m(turn, xs, ys)
+    assert start == pytest.approx(vertex, abs=1e-12)
+    assert worst == pytest.approx(0.3, abs=1e-12)  # the point 0.3 m right of the outgoing leg
+
+
 def test_the_car_swings_wide_and_cuts_a_right_angle_by_half() -> None:
     points = [(0.0, 0.0), (15.0, 0.0), (15.0, 10.0)]
     plain_curve = integrate_corner(math.pi / 2, KAPPA, TRANSITION_M, 400)
