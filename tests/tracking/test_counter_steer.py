@@ -116,6 +116,15 @@ def test_the_cross_track_at_an_oblique_corner_measures_to_the_outgoing_leg_throu
     start, worst = corner_cross_track_m(turn, xs, ys)
     assert start == pytest.approx(vertex, abs=1e-12)
     assert worst == pytest.approx(0.3, abs=1e-12)  # the point 0.3 m right of the outgoing leg
+    # Past the vertex on the outside of the turn: beyond the incoming leg's end (0.5 m from the
+    # vertex, not 0.3 m from the line it lies on), just past the outgoing leg's start (0.499 m from it).
+    past = (vertex + 0.4, 0.3)
+    assert math.cos(turn) * 0.4 + math.sin(turn) * 0.3 > 0.0
+    expected = abs(0.3 * math.cos(turn) - 0.4 * math.sin(turn))
+    _, worst_past = corner_cross_track_m(turn, np.append(xs[:-1], [past[0], xs[-1]]),
+                                         np.append(ys[:-1], [past[1], ys[-1]]))
+    assert worst_past == pytest.approx(expected, abs=1e-12)
+    assert expected > 0.49
 
 
 def test_the_car_swings_wide_and_cuts_a_right_angle_by_half() -> None:
