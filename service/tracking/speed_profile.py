@@ -246,7 +246,8 @@ def counter_steer_knots(turn_rad: float, kappa_peak: float, transition_m: float,
 def counter_steered_curve(turn_rad: float, kappa_peak: float, transition_m: float, counter_rad: float,
                           ds_max_m: float, samples_min: int = 200) -> CurveSamples:
     """:func:`counter_steer_knots`' curve from its entry (origin, heading 0), as
-    :func:`_integrate_curvature` gives it: at least ``samples_min`` steps of at most ``ds_max_m``."""
+    :func:`_integrate_curvature` gives it: at least ``samples_min`` steps of at most ``ds_max_m``,
+    and at most 5000."""
     knots_s, knots_kappa = counter_steer_knots(turn_rad, kappa_peak, transition_m, counter_rad)
     length = knots_s[-1]
     samples = min(max(samples_min, int(length / ds_max_m) + 1), 5000)
@@ -283,7 +284,8 @@ def counter_steer_rad(turn_rad: float, kappa_peak: float, room_m: float, limits:
     passes nearest the two legs (:func:`corner_cross_track_m`): swinging wide first moves the
     curve outwards, so it cuts less inside and swings more outside (for a 90-degree corner at the
     car's limit, half the plain curve's cut at about 13 degrees). Golden-section search on that
-    cross-track, which falls and then rises with the angle."""
+    cross-track, which falls and then rises with the angle, to within a microradian; a curve that
+    starts before the room counts as infinitely far (the start moves back as the angle grows)."""
     transition = transition_length_m(kappa_peak, corner_speed_mps(kappa_peak, limits), limits)
     start_m, deviation = corner_fit_of(turn_rad, kappa_peak, transition, 200)
     if deviation <= limits.corner_tolerance_m or start_m > room_m:
@@ -295,7 +297,7 @@ def counter_steer_rad(turn_rad: float, kappa_peak: float, room_m: float, limits:
         return worst_m if start_m <= room_m else math.inf
 
     lo, hi = 0.0, math.pi / 2.0
-    a, b = hi - GOLDEN * (hi - lo), lo + GOLDEN * (hi - lo)
+    a, b = (1.0 - GOLDEN) * hi, GOLDEN * hi
     fa, fb = cross_track_m(a), cross_track_m(b)
     for _ in range(30):
         if fa <= fb:
@@ -306,8 +308,7 @@ def counter_steer_rad(turn_rad: float, kappa_peak: float, room_m: float, limits:
             lo, a, fa = a, b, fb
             b = lo + GOLDEN * (hi - lo)
             fb = cross_track_m(b)
-    best = 0.5 * (lo + hi)
-    return best if cross_track_m(best) < cross_track_m(0.0) else 0.0
+    return lo  # 0, or an angle whose curve fits the room (a wider one that does not is never kept)
 
 
 def integrate_corner(turn_rad: float, kappa_peak: float, transition_m: float,

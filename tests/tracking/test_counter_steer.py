@@ -72,6 +72,12 @@ def test_the_knots_turn_by_the_corner_and_change_curvature_no_faster_than_a_plai
     else:
         assert min(kappa) == 0.0
     assert max(abs(k) for k in kappa) <= KAPPA * (1 + 1e-12)
+    # Each level as high as its area lets it be (the shortest curve), held only at the peak curvature.
+    slope = KAPPA / TRANSITION_M
+    assert max(kappa) == pytest.approx(min(KAPPA, math.sqrt((abs(turn) + 2.0 * counter) * slope)), rel=1e-12)
+    assert -min(kappa) == pytest.approx(min(KAPPA, math.sqrt(counter * slope)), rel=1e-12, abs=1e-15)
+    holds = [k0 for s0, s1, k0, k1 in zip(s, s[1:], kappa, kappa[1:], strict=False) if k0 == k1 != 0.0 and s1 > s0]
+    assert all(abs(level) == KAPPA for level in holds)
     slopes = [abs(k1 - k0) / (s1 - s0) for s0, s1, k0, k1 in zip(s, s[1:], kappa, kappa[1:], strict=False)
               if s1 > s0]
     assert max(slopes) <= KAPPA / TRANSITION_M * (1 + 1e-9)
@@ -79,6 +85,17 @@ def test_the_knots_turn_by_the_corner_and_change_curvature_no_faster_than_a_plai
     assert kappa == pytest.approx(kappa[::-1], abs=1e-12)
     assert [s[-1] - x for x in s[::-1]] == pytest.approx(s, abs=1e-12)
     assert kappa[0] == kappa[-1] == 0.0
+
+
+def test_the_curve_is_sampled_as_finely_as_asked_within_its_bounds() -> None:
+    turn, counter = math.radians(90.0), math.radians(13.0)
+    coarse = counter_steered_curve(turn, KAPPA, TRANSITION_M, counter, math.inf)
+    assert len(coarse[0]) == 201  # samples_min steps
+    fine = counter_steered_curve(turn, KAPPA, TRANSITION_M, counter, 0.005)
+    length = counter_steer_knots(turn, KAPPA, TRANSITION_M, counter)[0][-1]
+    assert fine[4] <= 0.005 and fine[4] * (len(fine[0]) - 1) == pytest.approx(length)
+    assert len(fine[0]) - 1 == int(length / 0.005) + 1
+    assert len(counter_steered_curve(turn, KAPPA, TRANSITION_M, counter, 1e-6)[0]) == 5001  # at most 5000 steps
 
 
 def test_with_no_counter_steer_the_curve_is_the_plain_corner() -> None:
@@ -173,6 +190,9 @@ def test_no_counter_steer_where_the_tightest_curve_keeps_to_the_tolerance_or_the
     gentle = math.radians(10.0)  # the car's curve passes within 0.1 m of a 10-degree corner
     assert counter_steer_rad(gentle, KAPPA, 100.0, CAR_PROFILE) == 0.0
     assert counter_steer_rad(math.pi / 2, KAPPA, 0.5, CAR_PROFILE) == 0.0  # not even the plain curve fits
+    plain = counter_steered_curve(math.pi / 2, KAPPA, TRANSITION_M, 0.0, math.inf)
+    just_plain, _ = corner_cross_track_m(math.pi / 2, plain[0], plain[1])
+    assert counter_steer_rad(math.pi / 2, KAPPA, just_plain, CAR_PROFILE) == 0.0  # the plain curve, and no wider
     # A short leg: the wide curve starts no farther before the vertex than there is room.
     unlimited = counter_steered_curve(math.pi / 2, KAPPA, TRANSITION_M,
                                       counter_steer_rad(math.pi / 2, KAPPA, 100.0, CAR_PROFILE), math.inf)
