@@ -31,7 +31,8 @@ from tests.daemon_harness import merge
 from tests.sitl.conftest import Sitl, start_sitl
 
 #: One 90-degree corner, 25 m, local NED about the vehicle's start (north, east).
-MISSION_NE = [(15.0, 0.0), (15.0, 10.0)]
+Mission = list[tuple[float, float]]
+MISSION_NE: Mission = [(15.0, 0.0), (15.0, 10.0)]
 CRUISE_MPS = 1.0
 MODE_MANUAL, MODE_HOLD, MODE_AUTO, MODE_GUIDED = 0, 4, 10, 15
 _results: dict[str, dict[str, float]] = {}
@@ -136,9 +137,10 @@ def set_param(link: Any, name: str, value: float) -> None:
     raise AssertionError(f"parameter {name} not set")
 
 
-def path_figures(track: Track, start_ne: tuple[float, float], t_start: float, t_end: float) -> dict[str, float]:
+def path_figures(track: Track, start_ne: tuple[float, float], t_start: float, t_end: float,
+                 mission: Mission = MISSION_NE) -> dict[str, float]:
     """Cross-track RMS/max against the mission's polyline, corner overshoot, rest distance, time."""
-    polyline = Polyline([start_ne, *MISSION_NE])
+    polyline = Polyline([start_ne, *mission])
     follower = PathTracker(polyline)
     errors, overshoot, sign, sign_changes = [], 0.0, 0, 0
     for t, north, east, _ in track.poses:
@@ -155,7 +157,7 @@ def path_figures(track: Track, start_ne: tuple[float, float], t_start: float, t_
     assert errors, "no poses while tracking"
     # Where it rests: the end of the second at rest that ends the window.
     last = [p for p in track.poses if p[0] <= t_end + 1.0][-1]
-    goal = MISSION_NE[-1]
+    goal = mission[-1]
     return {"cross_track_rms_m": math.sqrt(sum(e * e for e in errors) / len(errors)),
             "cross_track_max_m": max(abs(e) for e in errors), "corner_overshoot_m": overshoot,
             "corner_sign_changes": float(sign_changes),
@@ -185,11 +187,11 @@ def at_start(link: Any) -> tuple[float, float]:
     return position.x, position.y
 
 
-def run_guided(sitl: Sitl, config: DaemonConfig, during: Any = None) -> tuple[RunSummary, Track, float, float,
-                                                                             tuple[float, float]]:
+def run_guided(sitl: Sitl, config: DaemonConfig, during: Any = None,
+               mission: Mission = MISSION_NE) -> tuple[RunSummary, Track, float, float, tuple[float, float]]:
     link = sitl.observer()
     request_streams(link)
-    upload_mission(link, MISSION_NE)
+    upload_mission(link, mission)
     start_ne = at_start(link)
     watcher = Watcher(link)
     watcher.start()
@@ -211,13 +213,13 @@ def run_guided(sitl: Sitl, config: DaemonConfig, during: Any = None) -> tuple[Ru
     return summary, track, t0, t1, start_ne
 
 
-def tracking_window(track: Track, t0: float, rest_s: float = 1.0) -> tuple[float, float]:
+def tracking_window(track: Track, t0: float, rest_s: float = 1.0, mission: Mission = MISSION_NE) -> tuple[float, float]:
     """From the first movement to the first moment, within 3 m of the last waypoint, after which
     the rover stays below 0.08 m/s for ``rest_s`` (the same rule for GUIDED and for AUTO)."""
     poses = [p for p in track.poses if p[0] >= t0]
     moving = [t for t, _, _, speed in poses if speed > 0.1]
     assert moving, "the rover never moved"
-    goal = MISSION_NE[-1]
+    goal = mission[-1]
     for i, (t, north, east, _) in enumerate(poses):
         if t < moving[0] or math.hypot(goal[0] - north, goal[1] - east) > 3.0:
             continue
@@ -245,13 +247,13 @@ def test_a_mission_flown_to_the_end_in_guided(sitl: Sitl) -> None:
     assert all(speed < 0.1 for speed in moving_after_hold), moving_after_hold[:10]
 
 
-def came_to_rest_past_the_corner(track: Track, rest_s: float = 2.0) -> bool:
-    """The rover has reached the corner's waypoint, then moved on, and stayed at rest ``rest_s``
-    near the last waypoint (not pivoting at the corner)."""
-    if 1 not in track.reached or not track.poses:
+def came_to_rest_past_the_corner(track: Track, rest_s: float = 2.0, mission: Mission = MISSION_NE) -> bool:
+    """The rover has reached every corner's waypoint, then moved on, and stayed at rest ``rest_s``
+    near the last waypoint (not pivoting at a corner)."""
+    if not set(range(1, len(mission))) <= track.reached or not track.poses:
         return False
     now, north, east, _ = track.poses[-1]
-    if math.hypot(MISSION_NE[-1][0] - north, MISSION_NE[-1][1] - east) > 3.0:
+    if math.hypot(mission[-1][0] - north, mission[-1][1] - east) > 3.0:
         return False
     recent = [speed for t, _, _, speed in track.poses if t >= now - rest_s]
     moved = any(speed > 0.3 for t, _, _, speed in track.poses if t < now - rest_s)
@@ -259,14 +261,14 @@ def came_to_rest_past_the_corner(track: Track, rest_s: float = 2.0) -> bool:
     return moved and bool(recent) and max(recent) < 0.08 and track.poses[0][0] < now - 3 * rest_s
 
 
-def fly_auto(sitl: Sitl, name: str) -> dict[str, float]:
+def fly_auto(sitl: Sitl, name: str, mission: Mission = MISSION_NE) -> dict[str, float]:
     """The mission in ArduPilot's own AUTO at the same cruise speed, measured as GUIDED is."""
     link = sitl.observer()
     try:
         request_streams(link)
         set_param(link, "WP_SPEED", CRUISE_MPS)
         set_param(link, "CRUISE_SPEED", CRUISE_MPS)
-        upload_mission(link, MISSION_NE)
+        upload_mission(link, mission)
         start_ne = at_start(link)
         command(link, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         command(link, mavutil.mavlink.MAV_CMD_DO_SET_MODE, mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
@@ -275,15 +277,15 @@ def fly_auto(sitl: Sitl, name: str) -> dict[str, float]:
         t0 = time.monotonic()
         watcher.start()
         deadline = t0 + 90.0
-        while time.monotonic() < deadline and not came_to_rest_past_the_corner(watcher.track):
+        while time.monotonic() < deadline and not came_to_rest_past_the_corner(watcher.track, mission=mission):
             time.sleep(0.2)
         track = watcher.finish()
     finally:
         link.close()
-    assert came_to_rest_past_the_corner(track), ("AUTO did not finish the mission", track.reached,
+    assert came_to_rest_past_the_corner(track, mission=mission), ("AUTO did not finish the mission", track.reached,
                                                  track.poses[-1], track.modes)
-    begin, end = tracking_window(track, t0)
-    figures = path_figures(track, start_ne, begin, end)
+    begin, end = tracking_window(track, t0, mission=mission)
+    figures = path_figures(track, start_ne, begin, end, mission)
     print_figures(name, figures)
     return figures
 
@@ -433,17 +435,17 @@ def _print_comparison(capsys: pytest.CaptureFixture[str]) -> Any:
 CAR_ROVER = {"actuator_lag_s": 0.23, "min_turn_radius_m": 0.9}
 
 
-def fly_the_car_in_guided(tmp_path: Path) -> dict[str, float]:
-    (tmp_path / "car").mkdir()
+def fly_the_car_in_guided(tmp_path: Path, name: str = "guided-car", mission: Mission = MISSION_NE) -> dict[str, float]:
+    (tmp_path / "car").mkdir(parents=True)
     car = start_sitl(tmp_path / "car", model="rover")
     try:
         config = guided_config(car, rover=CAR_ROVER)
-        summary, track, t0, _, start_ne = run_guided(car, config)
+        summary, track, t0, _, start_ne = run_guided(car, config, mission=mission)
         assert summary.exit_code == 0, (summary.ended_by, summary.failsafes)
         assert "at rest" in summary.ended_by
-        begin, end = tracking_window(track, t0)
-        figures = path_figures(track, start_ne, begin, end)
-        print_figures("guided-car", figures)
+        begin, end = tracking_window(track, t0, mission=mission)
+        figures = path_figures(track, start_ne, begin, end, mission)
+        print_figures(name, figures)
         assert figures["rest_distance_m"] < config.control.goal_tolerance_m + 0.05
         return figures
     finally:
@@ -464,4 +466,20 @@ def test_the_same_mission_in_auto_on_the_car_for_comparison(tmp_path: Path) -> N
     finally:
         car.stop()
     guided = _results.get("guided-car") or fly_the_car_in_guided(tmp_path)  # run on its own: fly GUIDED too
+    assert_at_least_as_tight_as_auto(guided, auto)
+
+
+#: A zigzag with 90- and 135-degree corners on 6 and 8.5 m legs: the 135-degree one needs more
+#: than half of its legs to swing wide.
+ZIGZAG_NE: Mission = [(10.0, 0.0), (10.0, 6.0), (16.0, 0.0), (22.0, 6.0), (22.0, 12.0)]
+
+
+def test_the_car_on_a_zigzag_tracks_at_least_as_tightly_as_auto(tmp_path: Path) -> None:
+    guided = fly_the_car_in_guided(tmp_path / "guided", "guided-car-zigzag", ZIGZAG_NE)
+    (tmp_path / "auto").mkdir()
+    car = start_sitl(tmp_path / "auto", model="rover")
+    try:
+        auto = fly_auto(car, "auto-car-zigzag", ZIGZAG_NE)
+    finally:
+        car.stop()
     assert_at_least_as_tight_as_auto(guided, auto)
