@@ -231,9 +231,10 @@ def build_reference(config: TrajectoryReference | WaypointReference, base_dir: P
     return Trajectory(config.curve(base_dir), config.warp())
 
 
-#: The planned profile fits a curve at every corner (about 2 ms each here; a control step then costs
-#: the same whatever the path's length): more points than this would hold start-up for longer than
-#: about 10-15 s, and are refused with this number named.
+#: The planned profile fits a curve at every corner (about 2 ms each here, 1.6 times that for a car
+#: whose corners swing wide; a control step then costs the same whatever the path's length): more
+#: points than this would hold start-up for longer than about 10-15 s (a car's, 15-25 s), and are
+#: refused with this number named.
 PLANNED_PROFILE_MAX_POINTS = 5000
 
 

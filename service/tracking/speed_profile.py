@@ -284,7 +284,7 @@ def counter_steer_rad(turn_rad: float, kappa_peak: float, room_m: float, limits:
     passes nearest the two legs (:func:`corner_cross_track_m`): swinging wide first moves the
     curve outwards, so it cuts less inside and swings more outside (for a 90-degree corner at the
     car's limit, half the plain curve's cut at about 13 degrees). Golden-section search on that
-    cross-track, which falls and then rises with the angle, to within a microradian; a curve that
+    cross-track, which falls and then rises with the angle, to within 2e-5 rad; a curve that
     starts before the room counts as infinitely far (the start moves back as the angle grows)."""
     transition = transition_length_m(kappa_peak, corner_speed_mps(kappa_peak, limits), limits)
     start_m, deviation = corner_fit_of(turn_rad, kappa_peak, transition, 200)
@@ -299,7 +299,7 @@ def counter_steer_rad(turn_rad: float, kappa_peak: float, room_m: float, limits:
     lo, hi = 0.0, math.pi / 2.0
     a, b = (1.0 - GOLDEN) * hi, GOLDEN * hi
     fa, fb = cross_track_m(a), cross_track_m(b)
-    for _ in range(30):
+    for _ in range(24):
         if fa <= fb:
             hi, b, fb = b, a, fa
             a = hi - GOLDEN * (hi - lo)
@@ -378,8 +378,8 @@ def corner_piece(turn_rad: float, room_m: float, limits: ProfileLimits) -> tuple
     ``corner_tolerance_m`` of the vertex and starts no more than ``room_m`` before it. Bisection
     on the peak curvature: both the deviation and the room taken shrink as it grows. The peak is
     at most ``max_curvature_radpm``: a rover that cannot turn tighter passes farther from the
-    vertex than the tolerance, and then swings wide first (:func:`counter_steer_rad`) to pass as
-    near the two legs as its curvature lets it.
+    vertex than the tolerance (:func:`smoothed_pieces` then swings it wide,
+    :func:`wide_corner_piece`, to pass as near the two legs as its curvature lets it).
     Returns ``kappa_peak, T, speed, xs, ys, thetas, kappas, ds``."""
     def fit(kappa: float, samples: int) -> tuple[float, float, float, tuple[list[float], list[float], list[float],
                                                                               list[float], float]]:
@@ -400,15 +400,23 @@ def corner_piece(turn_rad: float, room_m: float, limits: ProfileLimits) -> tuple
         else:
             lo = mid
     kappa = math.exp(hi)
-    counter = counter_steer_rad(turn_rad, kappa, room_m, limits) if math.isfinite(limits.max_curvature_radpm) else 0.0
-    if counter > 0.0:
-        speed = corner_speed_mps(kappa, limits)
-        wide = counter_steered_curve(turn_rad, kappa, transition_length_m(kappa, speed, limits), counter, 0.005)
-        T, _ = corner_cross_track_m(turn_rad, wide[0], wide[1])
-        return kappa, T, speed, wide[0].tolist(), wide[1].tolist(), wide[2].tolist(), wide[3].tolist(), wide[4]
     samples = max(200, int(abs(turn_rad) / kappa / 0.005) + 1)
     T, _, speed, (xs, ys, thetas, kappas, ds) = fit(kappa, min(samples, 5000))
     return kappa, T, speed, xs, ys, thetas, kappas, ds
+
+
+def wide_corner_piece(turn_rad: float, kappa_peak: float, room_m: float, limits: ProfileLimits) -> tuple[
+        float, float, float, list[float], list[float], list[float], list[float], float] | None:
+    """A corner at the curvature limit ``kappa_peak`` swung wide (:func:`counter_steer_rad`)
+    within ``room_m``, as :func:`corner_piece` returns a corner; None where it need not or cannot."""
+    counter = counter_steer_rad(turn_rad, kappa_peak, room_m, limits)
+    if counter == 0.0:
+        return None
+    speed = corner_speed_mps(kappa_peak, limits)
+    xs, ys, thetas, kappas, ds = counter_steered_curve(turn_rad, kappa_peak,
+                                                       transition_length_m(kappa_peak, speed, limits), counter, 0.005)
+    start_m, _ = corner_cross_track_m(turn_rad, xs, ys)
+    return kappa_peak, start_m, speed, xs.tolist(), ys.tolist(), thetas.tolist(), kappas.tolist(), ds
 
 
 PathPiece = Piece | CornerPiece
@@ -427,16 +435,17 @@ def smoothed_pieces(polyline: Polyline, limits: ProfileLimits) -> list[PathPiece
         room_out = lengths[i] * (1.0 if i == n_legs - 1 else 0.5)
         corners.append(corner_piece(turn, min(room_in, room_out) * 0.999, limits) if abs(turn) > 1e-6 else None)
     tangents = [0.0 if c is None else c[1] for c in corners]
-    # A corner at the curvature limit may want more than half a shared leg to swing wide: each in
-    # turn takes what its neighbours leave of the legs it shares (their starts as they stand then).
+    # A corner at the curvature limit swings wide, and may want more than half a shared leg for it:
+    # each in turn takes what its neighbours leave of the legs it shares (their starts as they stand).
     for index, corner in enumerate(corners):
         if corner is None or corner[0] < limits.max_curvature_radpm * (1.0 - 1e-9):
             continue
         before = tangents[index - 1] if index > 0 else 0.0
         after = tangents[index + 1] if index + 1 < len(corners) else 0.0
         room = min(lengths[index] - before, lengths[index + 1] - after) * 0.999
-        wide = corner_piece(turns[index], room, limits)
-        corners[index], tangents[index] = wide, wide[1]
+        wide = wide_corner_piece(turns[index], corner[0], room, limits)
+        if wide is not None:
+            corners[index], tangents[index] = wide, wide[1]
     pieces: list[PathPiece] = []
     s = 0.0
     for leg in range(n_legs):
