@@ -227,7 +227,8 @@ def counter_steer_knots(turn_rad: float, kappa_peak: float, transition_m: float,
     and every change at the slope ``kappa_peak / transition_m`` of a plain corner's ramps (so it
     asks no more angular acceleration). A turn too small to reach a level peaks lower (a
     triangle of the same area). Symmetric in ``s``: the curve is its own mirror image about the
-    corner's bisector. With ``counter_rad = 0`` it is :func:`corner_curvature`'s corner."""
+    corner's bisector. With ``counter_rad = 0``, for a turn that reaches the peak, it is
+    :func:`corner_curvature`'s corner."""
     slope = kappa_peak / transition_m
     away = min(kappa_peak, math.sqrt(counter_rad * slope))  # its area: away^2 / slope (+ away hold)
     hold_away = (counter_rad - away * away / slope) / away if away == kappa_peak else 0.0
@@ -371,9 +372,11 @@ def transition_length_m(kappa_peak: float, speed_mps: float, limits: ProfileLimi
     return max(speed_mps * speed_mps * kappa_peak / limits.max_ang_accel_radps2, 0.01)
 
 
-def corner_piece(turn_rad: float, room_m: float, limits: ProfileLimits) -> tuple[float, float, float, list[float],
-                                                                                 list[float], list[float],
-                                                                                 list[float], float]:
+#: A planned corner: ``kappa_peak, T, speed, xs, ys, thetas, kappas, ds`` (see :func:`corner_piece`).
+PlannedCorner = tuple[float, float, float, list[float], list[float], list[float], list[float], float]
+
+
+def corner_piece(turn_rad: float, room_m: float, limits: ProfileLimits) -> PlannedCorner:
     """The gentlest corner curve (the smallest peak curvature, so the fastest) that passes within
     ``corner_tolerance_m`` of the vertex and starts no more than ``room_m`` before it. Bisection
     on the peak curvature: both the deviation and the room taken shrink as it grows. The peak is
@@ -405,8 +408,8 @@ def corner_piece(turn_rad: float, room_m: float, limits: ProfileLimits) -> tuple
     return kappa, T, speed, xs, ys, thetas, kappas, ds
 
 
-def wide_corner_piece(turn_rad: float, kappa_peak: float, room_m: float, limits: ProfileLimits) -> tuple[
-        float, float, float, list[float], list[float], list[float], list[float], float] | None:
+def wide_corner_piece(turn_rad: float, kappa_peak: float, room_m: float,
+                      limits: ProfileLimits) -> PlannedCorner | None:
     """A corner at the curvature limit ``kappa_peak`` swung wide (:func:`counter_steer_rad`)
     within ``room_m``, as :func:`corner_piece` returns a corner; None where it need not or cannot."""
     counter = counter_steer_rad(turn_rad, kappa_peak, room_m, limits)
@@ -429,7 +432,7 @@ def smoothed_pieces(polyline: Polyline, limits: ProfileLimits) -> list[PathPiece
     points, headings, lengths = polyline.points, polyline.headings_rad, polyline.lengths_m
     n_legs = len(lengths)
     turns = [wrap_angle_rad(headings[i] - headings[i - 1]) for i in range(1, n_legs)]
-    corners: list[tuple[float, float, float, list[float], list[float], list[float], list[float], float] | None] = []
+    corners: list[PlannedCorner | None] = []
     for i, turn in enumerate(turns, start=1):
         room_in = lengths[i - 1] * (1.0 if i == 1 else 0.5)
         room_out = lengths[i] * (1.0 if i == n_legs - 1 else 0.5)
