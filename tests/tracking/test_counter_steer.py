@@ -22,6 +22,7 @@ from service.tracking.speed_profile import (
     integrate_corner,
     piece_speed_cap_mps,
     transition_length_m,
+    wide_corner_piece,
 )
 
 CAR = RoverLimits(max_speed_mps=1.5, max_turn_rate_radps=1.5, max_wheel_speed_radps=20.0, max_accel_mps2=1.0,
@@ -189,6 +190,8 @@ def test_the_counter_steer_found_is_the_best_angle(turn_deg: float) -> None:
 def test_no_counter_steer_where_the_tightest_curve_keeps_to_the_tolerance_or_the_room_is_short() -> None:
     gentle = math.radians(10.0)  # the car's curve passes within 0.1 m of a 10-degree corner
     assert counter_steer_rad(gentle, KAPPA, 100.0, CAR_PROFILE) == 0.0
+    assert wide_corner_piece(gentle, KAPPA, 100.0, CAR_PROFILE) is None  # the plain corner stays
+    assert wide_corner_piece(math.pi / 2, KAPPA, 100.0, CAR_PROFILE) is not None
     assert counter_steer_rad(math.pi / 2, KAPPA, 0.5, CAR_PROFILE) == 0.0  # not even the plain curve fits
     plain = counter_steered_curve(math.pi / 2, KAPPA, TRANSITION_M, 0.0, math.inf)
     just_plain, _ = corner_cross_track_m(math.pi / 2, plain[0], plain[1])
