@@ -24,6 +24,7 @@ from drivers.ardupilot.monitor import AutopilotMonitor
 from drivers.ardupilot.rover import MODE_GUIDED, MODE_HOLD, TYPE_MASK_SPEED_AND_YAW_RATE, mode_name
 from drivers.interfaces import Actuator, DriverOperationError, DriverTimeoutError, Fault
 from drivers.mavlink import MavlinkLink, result_name
+from drivers.mavlink.packing import FramePacker
 from service.tracking.types import DriveCommand
 
 log = logging.getLogger(__name__)
@@ -31,6 +32,8 @@ log = logging.getLogger(__name__)
 #: How long a heartbeat that shows GUIDED left *and* the vehicle disarmed waits for the autopilot's
 #: clock (SYSTEM_TIME, ATTITUDE: about 1 Hz right after a boot) to say whether it rebooted.
 REBOOT_CONFIRM_S = 1.5
+
+_TARGET_PACKER = FramePacker(mavlink.MAVLink_set_position_target_local_ned_message)
 
 
 class GuidedVelocity(Actuator):
@@ -216,14 +219,16 @@ class GuidedVelocity(Actuator):
             log.warning("%s: %s", self.name, self._takeover.cause)
 
     def _send_target(self, v_mps: float, w_radps: float) -> None:
-        msg = self._link.mav.set_position_target_local_ned_encode(
-            self._link.time_boot_ms(), self._link.target_system, self._link.target_component,
-            mavlink.MAV_FRAME_BODY_NED, TYPE_MASK_SPEED_AND_YAW_RATE,
-            0.0, 0.0, 0.0,          # x, y, z: ignored
-            v_mps, 0.0, 0.0,        # vx forward, vy = 0 (used, see the module doc), vz ignored
-            0.0, 0.0, 0.0,          # acceleration: ignored
-            0.0, w_radps)           # yaw ignored, yaw rate (NED, clockwise positive)
-        if self._link.send(msg):
+        link = self._link
+        # SET_POSITION_TARGET_LOCAL_NED's fields in set_position_target_local_ned_encode's order, packed
+        # without a pymavlink message object (the same frame: drivers.mavlink.packing).
+        values = (link.time_boot_ms(), link.target_system, link.target_component,
+                  mavlink.MAV_FRAME_BODY_NED, TYPE_MASK_SPEED_AND_YAW_RATE,
+                  0.0, 0.0, 0.0,          # x, y, z: ignored
+                  v_mps, 0.0, 0.0,        # vx forward, vy = 0 (used, see the module doc), vz ignored
+                  0.0, 0.0, 0.0,          # acceleration: ignored
+                  0.0, w_radps)           # yaw ignored, yaw rate (NED, clockwise positive)
+        if link.send_values(_TARGET_PACKER, values):
             self._counts["targets_sent"] += 1
         else:
             self._counts["targets_dropped"] += 1

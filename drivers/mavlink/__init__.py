@@ -3,6 +3,8 @@
 - :mod:`drivers.mavlink.endpoints`: endpoint strings (``udpin``, ``udpout``, ``tcp``,
   ``tcpin``, serial) parsed once, for the daemon's link and the simulated vehicle alike;
 - :mod:`drivers.mavlink.framing`: frames found in bytes, decoded with pymavlink;
+- :mod:`drivers.mavlink.packing`: frames of the messages sent every cycle packed from their values,
+  the bytes pymavlink makes;
 - :mod:`drivers.mavlink.transports`: UDP, reconnecting TCP client, raw serial;
 - :mod:`drivers.mavlink.link`: :class:`MavlinkLink`, our heartbeat, ``command_long``
   with retries, routing to subscribers;

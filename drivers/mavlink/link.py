@@ -27,6 +27,7 @@ from drivers.interfaces import DriverInitError, DriverTimeoutError, Fault, Link,
 from drivers.mavlink.endpoints import parse_endpoint
 from drivers.mavlink.framing import MavlinkFramer
 from drivers.mavlink.names import TOPIC_RX, TOPIC_TX, MavMessage, MessageCallback, command_name
+from drivers.mavlink.packing import FramePacker
 from drivers.mavlink.signing import Signer, SigningKey
 from drivers.mavlink.transports import (
     DEFAULT_MAX_TX_BUFFER_BYTES,
@@ -331,6 +332,32 @@ class MavlinkLink(Link):
             self._emit_tap(TOPIC_TX, msg, time.monotonic(), self.source_system, self.source_component)
         return True
 
+    def send_values(self, packer: FramePacker, values: Sequence[Any]) -> bool:
+        """:meth:`send` of a message given as its field values (``packer``'s message type, the values
+        in pymavlink's field order): the same frame, counters and tap record, without a pymavlink
+        message object in between (see :mod:`drivers.mavlink.packing`). Never blocks."""
+        if self._transport is None or self._is_closed:
+            self._counters.add("tx_dropped")
+            return False
+        if self._signer is not None:
+            self._signer.before_send()
+        seq = self._mav.seq
+        try:
+            data = packer.pack(self._mav, values)
+        except Exception as exc:  # struct.error, OverflowError: a value its field cannot hold
+            self._counters.add("tx_encode_errors")
+            log.warning("MAVLink: cannot encode %s: %s", packer.msg_type, exc)
+            return False
+        self._mav.seq = (seq + 1) % 256
+        if not self._transport.write(data):
+            self._counters.add("tx_dropped")
+            return False
+        self._counters.add("tx_messages")
+        if self._tap is not None:
+            self._tap_record(TOPIC_TX, time.monotonic(), packer.msg_type, packer.msg_id, self.source_system,
+                             self.source_component, seq, packer.field_names, values)
+        return True
+
     async def command_long(
         self,
         command: int,
@@ -554,6 +581,28 @@ class MavlinkLink(Link):
                 "fields": tap_fields(msg),
             }
             self._tap(topic, record)
+        except Exception:
+            self._counters.add("tap_errors")
+            log.debug("MAVLink tap failed", exc_info=True)
+
+    def _tap_record(self, topic: str, t: float, msg_type: str, msg_id: int, sysid: int, compid: int, seq: int,
+                    names: Sequence[str], values: Sequence[Any]) -> None:
+        """:meth:`_emit_tap`'s record of a message given as its field names and values (all scalar
+        numbers: :class:`FramePacker`'s messages), the same fields as :func:`tap_fields` gives."""
+        assert self._tap is not None
+        try:
+            isfinite = math.isfinite
+            fields: dict[str, Any] = {}
+            for name, value in zip(names, values, strict=True):
+                kind = type(value)
+                if kind is float:
+                    fields[name] = value if isfinite(value) else None
+                elif kind is int:
+                    fields[name] = value
+                else:  # as tap_fields makes any other value
+                    fields[name] = _json_safe(value)
+            self._tap(topic, {"t_monotonic_s": t, "msg_type": msg_type, "msg_id": msg_id, "sysid": sysid,
+                              "compid": compid, "seq": seq, "fields": fields})
         except Exception:
             self._counters.add("tap_errors")
             log.debug("MAVLink tap failed", exc_info=True)
