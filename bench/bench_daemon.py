@@ -23,6 +23,10 @@ with the load in mind; the script prints the load average it started with).
    - MAVLink: ``neurotrack run`` and ``neurotrack sim --mavlink`` as two
      processes over UDP loopback, the daemon's CPU from ``/proc/<pid>/stat``.
    - Baseline: a bare asyncio loop sleeping to a 100 Hz absolute schedule.
+   - First, why a cycle costs what it costs: each one starts cold after the loop's sleep (on a busy
+     machine most of all), where a code path costs several times its cost in a tight loop. The
+     MAVLink target's frame, made as each cycle makes it (right after a 10 ms sleep) and in a tight
+     loop, through pymavlink and through the daemon's ``FramePacker``.
 2. **CAN receive throughput**: encoder-estimate frames of both axes sent by a
    thread at 220, 1,000 and 4,000 frames/s, then higher until the lag bound
    breaks, into the daemon's receive path (``OdriveCanLink`` + ``WheelOdometry``);
@@ -1123,8 +1127,58 @@ async def mavlink_latency(rate_hz: float, seconds: float, echo: bool) -> Latency
 # --- the stages -----------------------------------------------------------------------------------------------------
 
 
+def cold_send_figures(samples: int = 200) -> None:
+    """The MAVLink target's send path as each control cycle meets it: right after a 10 ms sleep (cold
+    caches), this thread's CPU for one SET_POSITION_TARGET_LOCAL_NED made into a frame plus its tap
+    fields, through pymavlink (``*_encode``, ``pack``, ``tap_fields``: the baseline) and through the
+    daemon's :class:`drivers.mavlink.packing.FramePacker`; the two interleaved, medians. A tight loop
+    of the same work (``hot``) shows how much of a cycle's cost is its start from cold."""
+    import statistics
+
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from drivers.mavlink.link import tap_fields
+    from drivers.mavlink.packing import FramePacker
+
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    packer = FramePacker(mavlink.MAVLink_set_position_target_local_ned_message)
+    values = (1234, 1, 1, 8, 3527, 0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1)
+
+    def by_pymavlink() -> None:
+        msg = mav.set_position_target_local_ned_encode(*values)
+        msg.pack(mav)
+        tap_fields(msg)
+
+    def by_packer() -> None:
+        packer.pack(mav, values)
+        dict(zip(packer.field_names, values, strict=True))
+
+    paths = {"pymavlink": by_pymavlink, "FramePacker": by_packer}
+    cold: dict[str, list[float]] = {name: [] for name in paths}
+    for _ in range(samples):
+        for name, work in paths.items():
+            time.sleep(0.01)
+            start = time.thread_time()
+            work()
+            cold[name].append(time.thread_time() - start)
+    hot: dict[str, float] = {}
+    for name, work in paths.items():
+        start = time.thread_time()
+        for _ in range(2000):
+            work()
+        hot[name] = (time.thread_time() - start) / 2000
+    print("   MAVLink target frame + tap fields, thread CPU (cold: right after a 10 ms sleep, median of "
+          f"{samples}; hot: a tight loop):")
+    base = statistics.median(cold["pymavlink"])
+    for name in paths:
+        value = statistics.median(cold[name])
+        print(f"   {name:<12} cold {1e6 * value:6.1f} us  {ratio(value, base)} of pymavlink   hot "
+              f"{1e6 * hot[name]:5.1f} us")
+
+
 def stage_cpu(seconds: float) -> None:
     print(f"\n== CPU of the daemon alone at 100 Hz, fraction of one core over {seconds:.0f} s of tracking ==")
+    cold_send_figures()
     bare = run_child(["bare-loop", "100", str(seconds)])["cpu_fraction"]
     print(f"   baseline: a bare asyncio loop sleeping at 100 Hz     {100 * bare:6.2f} %")
     rows: list[tuple[str, float, str]] = []
