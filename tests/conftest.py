@@ -33,3 +33,13 @@ def mount_tmpfs(tmp_path: Path) -> Iterator[Callable[[str], Path]]:
     yield mount
     for target in reversed(mounted):
         subprocess.run(["umount", "-l", str(target)], capture_output=True, check=False)
+
+
+@pytest.fixture(params=[0, 8], ids=["anchored", "direct"])
+def both_distance_searches(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> int:
+    """The batch's distance to the path measured both ways: always by the anchored search (0), and
+    one segment at a time wherever a run of rows has at most 8 segments in its windows (the default)."""
+    import service.tracking.batch
+
+    monkeypatch.setattr(service.tracking.batch, "_DIRECT_SEGMENTS", request.param)
+    return int(request.param)

@@ -11,6 +11,7 @@ The lock-step runner that drives this against a batched plant is :mod:`sim.batch
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -36,6 +37,9 @@ _BLOCK = 16
 #: The longest interval of arc length over which the planned speed's pieces are sorted out.
 _SPEED_INTERVAL_M = 0.1
 _EMPTY: Array = np.empty(0)
+#: Up to this many segments in a window, a run of rows on one path is measured against each
+#: segment in turn, its figures scalars (no gathers): cheaper than the anchored search's gathers.
+_DIRECT_SEGMENTS = 8
 
 
 def wrap_angle_rad(angle_rad: Array) -> Array:
@@ -807,8 +811,12 @@ class BatchPathDistance:
     polylines: candidate ``i`` measured against ``path[which[i]]``."""
 
     def __init__(self, path: Polyline | Sequence[Polyline], n: int, window_m: float = 3.0,
-                 which: IntArray | None = None) -> None:
+                 which: IntArray | None = None, direct_segments: int | None = None) -> None:
+        """``direct_segments``: the most segments a run of rows on one polyline is measured against
+        one segment at a time (see :meth:`_measure_direct`); 0: always anchored; None:
+        :data:`_DIRECT_SEGMENTS`."""
         paths = [path] if isinstance(path, Polyline) else list(path)
+        self.direct_segments = _DIRECT_SEGMENTS if direct_segments is None else direct_segments
         self._ax = np.array([p[0] for q in paths for p in q.points[:-1]])
         self._ay = np.array([p[1] for q in paths for p in q.points[:-1]])
         headings = np.array([h for q in paths for h in q.headings_rad])
@@ -819,6 +827,7 @@ class BatchPathDistance:
         self._ref_base = np.array([sum(counts[:i]) for i in range(len(paths))], dtype=np.int64)
         self._ref_top = self._ref_base + np.array(counts, dtype=np.int64) - 1
         self._which = np.zeros(n, dtype=np.int64) if which is None else np.asarray(which, dtype=np.int64)
+        self._runs = _runs_of(self._which)
         self.window_m = window_m
         self.s_m = np.zeros(n)
         self._first = True
@@ -830,6 +839,7 @@ class BatchPathDistance:
     def take(self, rows: IntArray) -> None:
         self.s_m = self.s_m[rows]
         self._which = self._which[rows]
+        self._runs = _runs_of(self._which)
         if not self._first:
             self._anchor, self._margin_m, self._moved_m = self._anchor[rows], self._margin_m[rows], self._moved_m[rows]
             self._span, self._x, self._y = self._span[rows], self._x[rows], self._y[rows]
@@ -853,24 +863,32 @@ class BatchPathDistance:
         the same segments), its closest segment is among those three, and only they are measured."""
         if self._first:
             first, last = self._ref_base[self._which], self._ref_top[self._which]
-            full = np.ones(x.shape, dtype=bool)
-            self._first = False
-            self._anchor, self._margin_m = first.copy(), np.zeros(x.shape)
-            self._moved_m, self._span = np.zeros(x.shape), np.stack([first, last], axis=1)
+            self._anchor, self._margin_m = first.copy(), np.zeros(x.size)
+            self._moved_m = np.zeros(x.size)
         else:
             base, top = self._ref_base[self._which], self._ref_top[self._which]
             first = _settle(self._start, self.s_m - self.window_m, self._span[:, 0], base, top)
             last = _settle(self._start, self.s_m + self.window_m, self._span[:, 1], base, top)
+        best_sq: Array = np.empty(x.shape)
+        best_s: Array = np.empty(x.shape)
+        anchored = self._measure_direct(x, y, first, last, best_sq, best_s)
+        if anchored is None:  # (a row measured directly is searched in full when next anchored: no margin kept)
+            self._first = False
+            self._span, self._x, self._y = np.stack([first, last], axis=1), x.copy(), y.copy()
+            self.s_m = best_s
+            return np.asarray(np.sqrt(best_sq), dtype=np.float64)
+        if self._first:
+            full = np.ones(x.shape, dtype=bool)
+            self._first = False
+        else:
             self._moved_m += np.hypot(x - self._x, y - self._y)
             full = ~(2.0 * self._moved_m + 1e-12 < self._margin_m)
             full |= (first != self._span[:, 0]) | (last != self._span[:, 1])
-            self._span = np.stack([first, last], axis=1)
-        self._x, self._y = x.copy(), y.copy()
+        self._span, self._x, self._y = np.stack([first, last], axis=1), x.copy(), y.copy()
+        full &= anchored
         rows = np.arange(x.size)
-        best_sq: Array = np.empty(x.shape)
-        best_s: Array = np.empty(x.shape)
         # The anchored rows: the anchor and its neighbours within the window, in order (the first smallest wins).
-        near = np.flatnonzero(~full)
+        near = np.flatnonzero(anchored & ~full)
         if near.size:
             index = self._anchor[near, None] + np.arange(-1, 2)
             outside = (index < first[near, None]) | (index > last[near, None])
@@ -904,3 +922,52 @@ class BatchPathDistance:
             self._moved_m[again] = 0.0
         self.s_m = best_s
         return np.asarray(np.sqrt(best_sq), dtype=np.float64)
+
+    def _measure_direct(self, x: Array, y: Array, first: IntArray, last: IntArray, best_sq: Array,
+                        best_s: Array) -> BoolArray | None:
+        """Each run of rows on one polyline whose windows together hold at most ``direct_segments``
+        segments: measured against each of those segments in turn, in order (the first smallest
+        wins), the segment's figures scalars: a handful of passes over the run's rows per segment,
+        no gathers. Those rows' squared distances and arc lengths go into ``best_sq`` and ``best_s``,
+        and they will be searched in full when next anchored. Returns the rows left to the anchored
+        search (None: none)."""
+        anchored: BoolArray | None = None
+        work = np.empty((6, x.size))
+        for start, stop in self._runs:
+            lo, hi = int(first[start:stop].min()), int(last[start:stop].max())
+            if hi - lo + 1 > self.direct_segments:
+                if anchored is None:
+                    anchored = np.zeros(x.size, dtype=bool)
+                anchored[start:stop] = True
+                continue
+            px, py, f, l_ = x[start:stop], y[start:stop], first[start:stop], last[start:stop]
+            rel_x, rel_y, along, dx, dy, d_sq = (w[:stop - start] for w in work)
+            better = np.empty(stop - start, dtype=bool)
+            b_sq, b_s = best_sq[start:stop], best_s[start:stop]
+            b_sq.fill(np.inf)
+            b_s.fill(np.nan)
+            for j in range(lo, hi + 1):
+                ux, uy = self._ux[j], self._uy[j]
+                np.subtract(px, self._ax[j], out=rel_x)
+                np.subtract(py, self._ay[j], out=rel_y)
+                np.multiply(rel_x, ux, out=along)  # along = rel_x ux + rel_y uy, clamped to the segment
+                np.multiply(rel_y, uy, out=dy)
+                np.add(along, dy, out=along)
+                np.minimum(np.maximum(along, 0.0, out=along), self._len[j], out=along)
+                np.subtract(rel_x, np.multiply(along, ux, out=dx), out=dx)
+                np.subtract(rel_y, np.multiply(along, uy, out=dy), out=dy)
+                np.add(np.multiply(dx, dx, out=d_sq), np.multiply(dy, dy, out=dy), out=d_sq)
+                np.less(d_sq, b_sq, out=better)
+                if not (int(f.max()) <= j <= int(l_.min())):  # a row whose window leaves j out
+                    better &= (f <= j) & (j <= l_)
+                np.copyto(b_sq, d_sq, where=better)
+                np.copyto(b_s, np.add(along, self._start[j], out=along), where=better)
+            self._margin_m[start:stop] = 0.0
+        return anchored
+
+
+def _runs_of(which: IntArray) -> list[tuple[int, int]]:
+    """The runs of rows of one value of ``which``: ``(start, stop)`` each."""
+    edges = np.flatnonzero(np.diff(which)) + 1
+    bounds = [0, *edges.tolist(), int(which.size)]
+    return [(a, b) for a, b in itertools.pairwise(bounds) if b > a]

@@ -612,6 +612,7 @@ def test_a_planned_path_without_speed_smoothing_takes_its_target_at_once() -> No
                 robot_walks(60))
 
 
+@pytest.mark.usefixtures("both_distance_searches")
 def test_the_distance_window_defaults_to_the_scalar_trackers_3_m() -> None:
     # A path that comes back 3.5 m of arc after a short first segment: the rover's closest point
     # jumps to the way back, then it is 1 cm off the first segment, which a 3 m window leaves out.
@@ -654,6 +655,7 @@ def test_planned_paths_of_one_batch_must_share_the_rovers_dynamics() -> None:
                           PlannedWaypointPath(SLANTED, 1.0, 0.5, slower)], 2, which=np.array([0, 1]))
 
 
+@pytest.mark.usefixtures("both_distance_searches")
 def test_candidates_measured_against_different_paths_each_get_their_trackers_distance() -> None:
     first = Polyline([(0.0, 0.0), (6.0, 0.0), (6.0, 1.0), (0.0, 1.0)])
     second = Polyline(SLANTED)
@@ -694,6 +696,7 @@ def test_a_reference_without_a_batch_form_is_refused_by_name() -> None:
 # --- the distance to the path ---------------------------------------------------------------------------
 
 
+@pytest.mark.usefixtures("both_distance_searches")
 def test_each_candidates_distance_to_the_path_is_the_scalar_trackers() -> None:
     # A path that comes back past its start: the window keeps each rover on its own part.
     path = Polyline([(0.0, 0.0), (6.0, 0.0), (6.0, 1.0), (0.0, 1.0), (0.0, 0.6), (3.0, 0.6)])
@@ -712,6 +715,7 @@ def test_each_candidates_distance_to_the_path_is_the_scalar_trackers() -> None:
     assert got[1] == pytest.approx(math.hypot(0.95, 0.17), **EXACT)
 
 
+@pytest.mark.usefixtures("both_distance_searches")
 def test_the_distance_of_the_candidates_kept_follows_their_own_closest_points() -> None:
     path = Polyline([(0.0, 0.0), (4.0, 0.0), (4.0, 1.0), (0.0, 1.0)])
     distance = BatchPathDistance(path, 3, window_m=1.0)
@@ -726,3 +730,25 @@ def test_the_distance_of_the_candidates_kept_follows_their_own_closest_points() 
         got = distance.distance(arr([p[0] for p in points]), arr([p[1] for p in points]))
         for i, (tracker, p) in enumerate(zip([trackers[2], trackers[1]], points, strict=True)):
             assert got[i] == pytest.approx(abs(tracker.project(*p).distance_m), **EXACT)
+
+
+@pytest.mark.usefixtures("both_distance_searches")
+def test_rows_on_a_short_path_and_on_a_long_one_are_each_measured_as_their_tracker_does() -> None:
+    # The rows of the short path (4 segments) have few segments in their windows; those of the
+    # figure-eight (64) many: with the default, the first run is measured segment by segment, the
+    # second by the anchored search, in the same call.
+    from service.tune import figure_eight_points
+
+    short = Polyline([(0.0, 0.0), (4.0, 0.0), (4.0, 1.0), (0.0, 1.0), (0.0, 0.5)])
+    eight = Polyline(figure_eight_points())
+    which = np.array([0, 0, 1, 1, 1])
+    distance = BatchPathDistance([short, eight], 5, which=which)
+    trackers = [PathTracker([short, eight][w]) for w in which]
+    for k in range(60):
+        walks = [(0.1 * k, 0.2), (4.2 - 0.1 * k, 0.8 + 0.004 * k), eight.point_at(0.05 * k)[:2],
+                 (eight.point_at(0.2 * k)[0] + 0.1, eight.point_at(0.2 * k)[1]), (0.01 * k, -0.02 * k)]
+        got = distance.distance(arr([w[0] for w in walks]), arr([w[1] for w in walks]))
+        for i, tracker in enumerate(trackers):
+            projection = tracker.project(*walks[i])
+            assert got[i] == pytest.approx(abs(projection.distance_m), **EXACT), (k, i)
+            assert distance.s_m[i] == pytest.approx(projection.s_m, **EXACT), (k, i)

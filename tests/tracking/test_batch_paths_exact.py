@@ -423,6 +423,7 @@ def test_a_rover_on_the_planned_path_searches_only_its_own_pieces_when_another_s
 # --- the distance to the path: a point that jumps ------------------------------------------------------------
 
 
+@pytest.mark.usefixtures("both_distance_searches")
 def test_a_point_that_jumps_across_the_origin_is_measured_against_every_segment_again() -> None:
     # A square about the origin, every segment within the window: after the first search a row
     # measures only its anchor and the anchor's neighbours while it cannot have left them. Each
@@ -456,6 +457,7 @@ def measure_both(path: Polyline, window_m: float, walks: Sequence[Sequence[tuple
     return distance
 
 
+@pytest.mark.usefixtures("both_distance_searches")
 def test_a_segment_that_comes_into_the_window_is_measured_as_soon_as_it_does() -> None:
     # The path comes back to 5 cm above its own third segment; the 2.4 m window about the rover's
     # last closest point leaves that return out until the rover has moved 20 cm on (forward) or
@@ -469,6 +471,7 @@ def test_a_segment_that_comes_into_the_window_is_measured_as_soon_as_it_does() -
         assert distance.distance(arr([1.7]), arr([0.1]))[0] == pytest.approx(0.065 / math.hypot(1.3, 0.95), **EXACT)
 
 
+@pytest.mark.usefixtures("both_distance_searches")
 def test_a_point_equally_far_from_the_anchors_two_neighbours_takes_the_first() -> None:
     # A U: anchored on its bottom, the rover moves up between the legs, 1 m from each: the first
     # (the left leg, arc length 0.5) is its closest point, as in the scalar tracker.
@@ -477,6 +480,7 @@ def test_a_point_equally_far_from_the_anchors_two_neighbours_takes_the_first() -
     assert distance.s_m[0] == pytest.approx(0.5, **EXACT)
 
 
+@pytest.mark.usefixtures("both_distance_searches")
 def test_a_point_that_moved_just_past_half_the_margin_is_searched_in_full() -> None:
     # Anchored on the bottom (0.2 m away), with the top 0.8 m away: a margin of 0.6 m. The rover
     # moves straight up by 0.3 m and 0.2 picometres: the top is then 0.4 pm nearer than the
