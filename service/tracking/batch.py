@@ -31,7 +31,6 @@ BoolArray = npt.NDArray[np.bool_]
 
 ControllerKind = Literal["discrete", "neurodynamic", "backstepping"]
 _TWO_PI = 2.0 * math.pi
-_SMALL_DTHETA_RAD = 1e-6  # as service.tracking.kinematics
 #: Samples per block in the search for the closest point of a corner's curve.
 _BLOCK = 16
 #: The longest interval of arc length over which the planned speed's pieces are sorted out.
@@ -222,13 +221,28 @@ def integrate_arc(x_m: Array, y_m: Array, theta_rad: Array, v_mps: Array, w_radp
     """The unicycle (2) moved exactly along its arc, as :func:`service.tracking.kinematics.integrate_arc`."""
     dtheta_rad = w_radps * dt_s
     half = 0.5 * dtheta_rad
-    small = np.abs(half) < _SMALL_DTHETA_RAD
-    with np.errstate(invalid="ignore", divide="ignore"):
-        chord_factor = np.where(small, 1.0 - half * half / 6.0, np.sin(half) / half)
-    distance_m = v_mps * dt_s * chord_factor
+    distance_m = v_mps * dt_s * _sinc(half)
     mean_heading_rad = theta_rad + half
     return (x_m + distance_m * np.cos(mean_heading_rad), y_m + distance_m * np.sin(mean_heading_rad),
             wrap_angle_rad(theta_rad + dtheta_rad))
+
+
+#: Up to this half heading change, ``sin(h) / h`` is its Taylor series to ``h^8`` (the next term,
+#: ``h^10 / 11!``, is below 3e-18 there: under half a rounding of 1).
+_SINC_SERIES_RAD = 0.1
+
+
+def _sinc(half_rad: Array) -> Array:
+    """``sin(h) / h`` (1 at 0), as the scalar ``integrate_arc``'s chord factor to rounding: by its
+    series where ``|h| <= 0.1`` (a step's heading change, nearly always: five passes, no sine), by
+    ``np.sin`` elsewhere."""
+    h_sq = half_rad * half_rad
+    sinc = 1.0 - h_sq / 6.0 * (1.0 - h_sq / 20.0 * (1.0 - h_sq / 42.0 * (1.0 - h_sq / 72.0)))
+    wide = np.flatnonzero(~(np.abs(half_rad) <= _SINC_SERIES_RAD))
+    if wide.size:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            sinc[wide] = np.sin(half_rad[wide]) / half_rad[wide]
+    return np.asarray(sinc, dtype=np.float64)
 
 
 # --- references ----------------------------------------------------------------------------------
@@ -334,6 +348,13 @@ class BatchWaypointPath:
         last = np.maximum(self._d_segment, first)
         best_sq = np.full(x.shape, np.inf)
         best_s, best_index = self.s_robot_m.copy(), first.copy()
+        lo, hi = int(first.min()), int(last.max())
+        if hi - lo + 1 <= _DIRECT_SEGMENTS:  # few segments in all: one at a time, no gathers
+            _closest_on_segments(x, y, lo, hi, first, last,
+                                 (self._ax, self._ay, self._ux, self._uy, self._len, self._start), best_sq, best_s,
+                                 best_index)
+            self.s_robot_m, self._robot_segment = best_s, best_index
+            return
         top = self._len.size - 1
         for step in range(int((last - first).max()) + 1):
             index = np.minimum(first + step, top)
@@ -932,7 +953,6 @@ class BatchPathDistance:
         and they will be searched in full when next anchored. Returns the rows left to the anchored
         search (None: none)."""
         anchored: BoolArray | None = None
-        work = np.empty((6, x.size))
         for start, stop in self._runs:
             lo, hi = int(first[start:stop].min()), int(last[start:stop].max())
             if hi - lo + 1 > self.direct_segments:
@@ -940,30 +960,43 @@ class BatchPathDistance:
                     anchored = np.zeros(x.size, dtype=bool)
                 anchored[start:stop] = True
                 continue
-            px, py, f, l_ = x[start:stop], y[start:stop], first[start:stop], last[start:stop]
-            rel_x, rel_y, along, dx, dy, d_sq = (w[:stop - start] for w in work)
-            better = np.empty(stop - start, dtype=bool)
-            b_sq, b_s = best_sq[start:stop], best_s[start:stop]
-            b_sq.fill(np.inf)
-            b_s.fill(np.nan)
-            for j in range(lo, hi + 1):
-                ux, uy = self._ux[j], self._uy[j]
-                np.subtract(px, self._ax[j], out=rel_x)
-                np.subtract(py, self._ay[j], out=rel_y)
-                np.multiply(rel_x, ux, out=along)  # along = rel_x ux + rel_y uy, clamped to the segment
-                np.multiply(rel_y, uy, out=dy)
-                np.add(along, dy, out=along)
-                np.minimum(np.maximum(along, 0.0, out=along), self._len[j], out=along)
-                np.subtract(rel_x, np.multiply(along, ux, out=dx), out=dx)
-                np.subtract(rel_y, np.multiply(along, uy, out=dy), out=dy)
-                np.add(np.multiply(dx, dx, out=d_sq), np.multiply(dy, dy, out=dy), out=d_sq)
-                np.less(d_sq, b_sq, out=better)
-                if not (int(f.max()) <= j <= int(l_.min())):  # a row whose window leaves j out
-                    better &= (f <= j) & (j <= l_)
-                np.copyto(b_sq, d_sq, where=better)
-                np.copyto(b_s, np.add(along, self._start[j], out=along), where=better)
+            best_sq[start:stop] = np.inf
+            best_s[start:stop] = np.nan
+            _closest_on_segments(x[start:stop], y[start:stop], lo, hi, first[start:stop], last[start:stop],
+                                 (self._ax, self._ay, self._ux, self._uy, self._len, self._start),
+                                 best_sq[start:stop], best_s[start:stop])
             self._margin_m[start:stop] = 0.0
         return anchored
+
+
+def _closest_on_segments(x: Array, y: Array, lo: int, hi: int, first: IntArray, last: IntArray,
+                         segments: tuple[Array, Array, Array, Array, Array, Array], best_sq: Array, best_s: Array,
+                         best_index: IntArray | None = None) -> None:
+    """Each point's closest point on its own segments ``first..last`` (within ``lo..hi``), in order
+    (the first smallest wins), as :meth:`Polyline.project`'s loop: one segment at a time, its
+    figures ``(ax, ay, ux, uy, length, start)`` scalars, a dozen in-place passes over the points
+    per segment. Where a segment is closer than ``best_sq``, it updates ``best_sq``, ``best_s``
+    (the arc length there) and ``best_index`` (in place)."""
+    ax, ay, ux, uy, length, start = segments
+    rel_x, rel_y, along, dx, dy, d_sq = np.empty((6, x.size))
+    better = np.empty(x.size, dtype=bool)
+    for j in range(lo, hi + 1):
+        u_x, u_y = ux[j], uy[j]
+        np.subtract(x, ax[j], out=rel_x)
+        np.subtract(y, ay[j], out=rel_y)
+        np.multiply(rel_x, u_x, out=along)  # along = rel_x ux + rel_y uy, clamped to the segment
+        np.add(along, np.multiply(rel_y, u_y, out=dy), out=along)
+        np.minimum(np.maximum(along, 0.0, out=along), length[j], out=along)
+        np.subtract(rel_x, np.multiply(along, u_x, out=dx), out=dx)
+        np.subtract(rel_y, np.multiply(along, u_y, out=dy), out=dy)
+        np.add(np.multiply(dx, dx, out=d_sq), np.multiply(dy, dy, out=dy), out=d_sq)
+        np.less(d_sq, best_sq, out=better)
+        if not (int(first.max()) <= j <= int(last.min())):  # a point whose segments leave j out
+            better &= (first <= j) & (j <= last)
+        np.copyto(best_sq, d_sq, where=better)
+        np.copyto(best_s, np.add(along, start[j], out=along), where=better)
+        if best_index is not None:
+            np.copyto(best_index, j, where=better)
 
 
 def _runs_of(which: IntArray) -> list[tuple[int, int]]:

@@ -318,6 +318,7 @@ def robot_walks(n_steps: int) -> list[list[tuple[float, float]]]:
 ELL = [(0.0, 0.0), (4.0, 0.0), (4.0, 4.0)]
 
 
+@pytest.mark.usefixtures("both_distance_searches")
 @pytest.mark.parametrize(("tau_s", "tau2_m"), [(0.0, 0.0), (0.5, 0.8)])
 def test_each_candidate_on_a_waypoint_path_is_its_own_scalar_path(tau_s: float, tau2_m: float) -> None:
     scalars = [WaypointPath(ELL, 1.0, tau_s, tau2_m) for _ in range(3)]
@@ -330,6 +331,7 @@ def test_each_candidate_on_a_waypoint_path_is_its_own_scalar_path(tau_s: float, 
     assert states[0][0][:5] == (0.0, 0.0, 0.0, 0.0 if tau_s > 0.0 else 1.0, 0.0)  # the start ramp at t = 0
 
 
+@pytest.mark.usefixtures("both_distance_searches")
 def test_a_waypoint_path_keeping_some_candidates_runs_them_on_as_before() -> None:
     scalars = [WaypointPath(ELL, 1.0, 0.5, 0.8) for _ in range(3)]
     batched = batch_reference(WaypointPath(ELL, 1.0, 0.5, 0.8), 3, 0.1, 80)

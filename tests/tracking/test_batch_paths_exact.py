@@ -392,6 +392,7 @@ def _lead_one_rover_leave_the_other(scalars: list[WaypointPath], batched: BatchW
         rover = (float(got.x_m[0]), float(got.y_m[0]))  # on its desired point
 
 
+@pytest.mark.usefixtures("both_distance_searches")
 def test_a_rover_searches_only_its_own_segments_when_another_searches_more() -> None:
     # Rover 0 keeps up with its desired point, rover 1 waits at the start: rover 0 searches its one
     # segment while rover 1 searches three. Then rover 0 stands 10 cm beside the last segment,
