@@ -37,9 +37,11 @@ def mount_tmpfs(tmp_path: Path) -> Iterator[Callable[[str], Path]]:
 
 @pytest.fixture(params=[0, 8], ids=["anchored", "direct"])
 def both_distance_searches(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> int:
-    """The batch's distance to the path measured both ways: always by the anchored search (0), and
-    one segment at a time wherever a run of rows has at most 8 segments in its windows (the default)."""
+    """The batch's closest points on a polyline searched both ways: always by the anchored search (0),
+    and one segment at a time wherever a run of rows (of any number) has at most 8 segments in its
+    windows (as the default does for a run of 1500 rows or more)."""
     import service.tracking.batch
 
     monkeypatch.setattr(service.tracking.batch, "_DIRECT_SEGMENTS", request.param)
+    monkeypatch.setattr(service.tracking.batch, "_DIRECT_MIN_ROWS", 0)
     return int(request.param)

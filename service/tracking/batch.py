@@ -36,9 +36,12 @@ _BLOCK = 16
 #: The longest interval of arc length over which the planned speed's pieces are sorted out.
 _SPEED_INTERVAL_M = 0.1
 _EMPTY: Array = np.empty(0)
-#: Up to this many segments in a window, a run of rows on one path is measured against each
-#: segment in turn, its figures scalars (no gathers): cheaper than the anchored search's gathers.
+#: Up to this many segments in a window, a run of at least :data:`_DIRECT_MIN_ROWS` rows on one
+#: path is measured against each segment in turn, its figures scalars (no gathers): cheaper than
+#: the anchored search's gathers, once the rows are enough to outweigh a dozen numpy calls per
+#: segment (measured: at 150 rows a run it is twice the anchored search's time; at 1500 even).
 _DIRECT_SEGMENTS = 8
+_DIRECT_MIN_ROWS = 1500
 
 
 def wrap_angle_rad(angle_rad: Array) -> Array:
@@ -349,7 +352,7 @@ class BatchWaypointPath:
         best_sq = np.full(x.shape, np.inf)
         best_s, best_index = self.s_robot_m.copy(), first.copy()
         lo, hi = int(first.min()), int(last.max())
-        if hi - lo + 1 <= _DIRECT_SEGMENTS:  # few segments in all: one at a time, no gathers
+        if hi - lo + 1 <= _DIRECT_SEGMENTS and x.size >= _DIRECT_MIN_ROWS:  # one at a time, no gathers
             _closest_on_segments(x, y, lo, hi, first, last,
                                  (self._ax, self._ay, self._ux, self._uy, self._len, self._start), best_sq, best_s,
                                  best_index)
@@ -834,8 +837,8 @@ class BatchPathDistance:
     def __init__(self, path: Polyline | Sequence[Polyline], n: int, window_m: float = 3.0,
                  which: IntArray | None = None, direct_segments: int | None = None) -> None:
         """``direct_segments``: the most segments a run of rows on one polyline is measured against
-        one segment at a time (see :meth:`_measure_direct`); 0: always anchored; None:
-        :data:`_DIRECT_SEGMENTS`."""
+        one segment at a time (see :meth:`_measure_direct`; a run of :data:`_DIRECT_MIN_ROWS` rows
+        or more); 0: always anchored; None: :data:`_DIRECT_SEGMENTS`."""
         paths = [path] if isinstance(path, Polyline) else list(path)
         self.direct_segments = _DIRECT_SEGMENTS if direct_segments is None else direct_segments
         self._ax = np.array([p[0] for q in paths for p in q.points[:-1]])
@@ -955,7 +958,7 @@ class BatchPathDistance:
         anchored: BoolArray | None = None
         for start, stop in self._runs:
             lo, hi = int(first[start:stop].min()), int(last[start:stop].max())
-            if hi - lo + 1 > self.direct_segments:
+            if hi - lo + 1 > self.direct_segments or stop - start < _DIRECT_MIN_ROWS:
                 if anchored is None:
                     anchored = np.zeros(x.size, dtype=bool)
                 anchored[start:stop] = True

@@ -737,8 +737,8 @@ def test_the_distance_of_the_candidates_kept_follows_their_own_closest_points() 
 @pytest.mark.usefixtures("both_distance_searches")
 def test_rows_on_a_short_path_and_on_a_long_one_are_each_measured_as_their_tracker_does() -> None:
     # The rows of the short path (4 segments) have few segments in their windows; those of the
-    # figure-eight (64) many: with the default, the first run is measured segment by segment, the
-    # second by the anchored search, in the same call.
+    # figure-eight (64) many: searched one segment at a time where it can be, the first run is
+    # measured segment by segment, the second by the anchored search, in the same call.
     from service.tune import figure_eight_points
 
     short = Polyline([(0.0, 0.0), (4.0, 0.0), (4.0, 1.0), (0.0, 1.0), (0.0, 0.5)])
