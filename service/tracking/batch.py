@@ -610,25 +610,39 @@ class BatchPlannedPath:
             cx, cy, r = self._blocks(i)
             self._block_cx[i, :cx.size], self._block_cy[i, :cy.size], self._block_r[i, :r.size] = cx, cy, r
         self._block_ids = np.arange(width)
-        self._window = np.arange(3 * _BLOCK)
+        # Each corner's samples followed by 3 blocks' worth of copies of its last one, as rows of
+        # three blocks from any sample on: a search window is one row of these (a contiguous copy),
+        # and past the corner's end it meets copies of the last sample, never the next piece's.
+        window = 3 * _BLOCK
+        padded_x, padded_y, self._padded_offset = [], [], np.zeros(n_pieces, dtype=np.int64)
+        at = 0
+        for i in corners:
+            xs, ys = self._corner_xy[i]  # type: ignore[misc]
+            self._padded_offset[i] = at
+            padded_x += [xs, np.full(window, xs[-1])]
+            padded_y += [ys, np.full(window, ys[-1])]
+            at += xs.size + window
+        self._window_x = np.lib.stride_tricks.sliding_window_view(
+            np.concatenate(padded_x) if padded_x else np.zeros(window), window)
+        self._window_y = np.lib.stride_tricks.sliding_window_view(
+            np.concatenate(padded_y) if padded_y else np.zeros(window), window)
 
     def _closest_samples(self, index: IntArray, px: Array, py: Array) -> IntArray:
         """The flat index of each point's closest sample of its own corner ``index``: the first
         smallest squared distance, as :meth:`CornerPiece.closest_along_m`'s loop finds it. Searched
         in the three blocks about the nearest block centre; a point for which any other block could
         hold a sample as close (by its centre's distance less its radius) is searched in full."""
-        xs, ys = self._xs, self._ys
         centre_dx, centre_dy = self._block_cx[index] - px[:, None], self._block_cy[index] - py[:, None]
         to_centre_sq = centre_dx * centre_dx + centre_dy * centre_dy
         nearest = np.argmin(to_centre_sq, axis=1)
         first_block = np.maximum(nearest - 1, 0)
-        offset = self._offset[index]
-        window = (np.minimum(first_block[:, None] * _BLOCK + self._window, (self._count[index] - 1)[:, None])
-                  + offset[:, None])
-        d_sq = (xs[window] - px[:, None]) ** 2 + (ys[window] - py[:, None]) ** 2
+        window_start = self._padded_offset[index] + first_block * _BLOCK
+        d_sq = (self._window_x[window_start] - px[:, None]) ** 2 + (self._window_y[window_start] - py[:, None]) ** 2
         pick = np.argmin(d_sq, axis=1)
         rows = np.arange(px.size)
-        best, best_sq = window[rows, pick], d_sq[rows, pick]
+        best_sq = d_sq[rows, pick]
+        # (a copy of the last sample past the end is the last sample: the first of them is picked)
+        best = np.minimum(first_block * _BLOCK + pick, self._count[index] - 1) + self._offset[index]
         blocks = self._block_ids
         in_window = (blocks >= first_block[:, None]) & (blocks <= first_block[:, None] + 2)
         # A block could hold a sample as close when its centre is within that distance plus its radius.

@@ -46,6 +46,7 @@ ABOUT_ORIGIN = [(-3.0, -0.2), (0.3, -0.2), (0.3, 3.0), (6.0, 6.0)]
 #: A hairpin: a turn of 159 degrees on a small curve, whose two ends are near each other; about its
 #: curve's centre the closest sample can lie blocks away from the nearest block centre.
 HAIRPIN = [(-4.0, -0.75), (0.0, -0.75), (-4.0, 0.75)]
+ZIGZAG_CORNERS = [(0.0, 0.0), (4.0, 0.0), (4.0, 4.0), (8.0, 4.0)]
 #: A single straight piece: its speed table is one piece wide.
 STRAIGHT = [(0.0, 0.0), (2.35, 0.0)]
 #: Shorter than two of the speed table's 0.1 m intervals.
@@ -264,6 +265,23 @@ def test_the_pruned_search_finds_the_first_closest_sample_anywhere_about_a_corne
         # The scalar loop itself on a few of them.
         for k in range(0, px.size, 97):
             assert got[k] * piece.ds_m == pytest.approx(piece.closest_along_m(float(px[k]), float(py[k])), **EXACT)
+
+
+
+def test_every_search_window_of_a_corner_holds_its_own_samples_then_copies_of_its_last() -> None:
+    # A window of three blocks from any of the corner's samples on: the samples from there, and
+    # past the corner's end its last sample again (never the next corner's, nor the first's).
+    reference = planned(ZIGZAG_CORNERS, limits_of(0.5, 0.1, tolerance_m=0.3))
+    batched = BatchPlannedPath(reference, 1)
+    corners = [(i, p) for i, p in enumerate(reference.pieces) if isinstance(p, CornerPiece)]
+    assert len(corners) >= 2
+    for index, piece in corners:
+        xs, ys = np.array(piece.xs), np.array(piece.ys)
+        for j in range(xs.size):
+            row = batched._padded_offset[index] + j
+            want = np.minimum(np.arange(j, j + 48), xs.size - 1)
+            assert batched._window_x[row].tolist() == xs[want].tolist()
+            assert batched._window_y[row].tolist() == ys[want].tolist()
 
 
 def test_about_the_hairpins_centre_the_closest_sample_is_blocks_from_the_nearest_block_centre() -> None:
