@@ -971,8 +971,12 @@ class BatchPathDistance:
         search (None: none)."""
         anchored: BoolArray | None = None
         for start, stop in self._runs:
-            lo, hi = int(first[start:stop].min()), int(last[start:stop].max())
-            if hi - lo + 1 > self.direct_segments or stop - start < _DIRECT_MIN_ROWS:
+            lo = hi = 0
+            direct = stop - start >= _DIRECT_MIN_ROWS
+            if direct:
+                lo, hi = int(first[start:stop].min()), int(last[start:stop].max())
+                direct = hi - lo + 1 <= self.direct_segments
+            if not direct:
                 if anchored is None:
                     anchored = np.zeros(x.size, dtype=bool)
                 anchored[start:stop] = True
