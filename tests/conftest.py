@@ -35,13 +35,15 @@ def mount_tmpfs(tmp_path: Path) -> Iterator[Callable[[str], Path]]:
         subprocess.run(["umount", "-l", str(target)], capture_output=True, check=False)
 
 
-@pytest.fixture(params=[0, 8], ids=["anchored", "direct"])
-def both_distance_searches(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> int:
-    """The batch's closest points on a polyline searched both ways: always by the anchored search (0),
-    and one segment at a time wherever a run of rows (of any number) has at most 8 segments in its
-    windows (as the default does for a run of 1500 rows or more)."""
+@pytest.fixture(params=[(0, 0), (8, 0), (8, 1 << 62)], ids=["anchored", "direct", "gathered"])
+def each_distance_search(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> int:
+    """The batch's closest points on a polyline searched each way it can be: always by the anchored
+    search; one segment at a time for every run of rows (of any number) with at most 8 segments in
+    its windows (as the default does for a run of 1500 rows or more); each row's own few segments
+    gathered (as the default does for the rows of smaller runs)."""
     import service.tracking.batch
 
-    monkeypatch.setattr(service.tracking.batch, "_DIRECT_SEGMENTS", request.param)
-    monkeypatch.setattr(service.tracking.batch, "_DIRECT_MIN_ROWS", 0)
-    return int(request.param)
+    segments, min_rows = request.param
+    monkeypatch.setattr(service.tracking.batch, "_DIRECT_SEGMENTS", segments)
+    monkeypatch.setattr(service.tracking.batch, "_DIRECT_MIN_ROWS", min_rows)
+    return int(segments)

@@ -987,7 +987,39 @@ class BatchPathDistance:
                                  (self._ax, self._ay, self._ux, self._uy, self._len, self._start),
                                  best_sq[start:stop], best_s[start:stop])
             self._margin_m[start:stop] = 0.0
-        return anchored
+        if anchored is None:
+            return None
+        # The rows of small runs whose own windows are narrow: each row's segments in turn, gathered.
+        narrow = anchored & (last - first < self.direct_segments)
+        rows = np.flatnonzero(narrow)
+        if rows.size:
+            best_sq[rows], best_s[rows] = self._closest_gathered(x[rows], y[rows], first[rows], last[rows])
+            self._margin_m[rows] = 0.0
+            anchored &= ~narrow
+        return anchored if anchored.any() else None
+
+    def _closest_gathered(self, x: Array, y: Array, first: IntArray, last: IntArray) -> tuple[Array, Array]:
+        """Each point's squared distance to its own segments ``first..last`` and the arc length of
+        its closest point, the segments taken in order (the first smallest wins; past a row's last
+        segment its last is measured again, never closer), each one's figures gathered per row."""
+        best_sq, best_s = np.full(x.size, np.inf), np.full(x.size, np.nan)
+        rel_x, rel_y, along, dx, dy, d_sq = np.empty((6, x.size))
+        better = np.empty(x.size, dtype=bool)
+        for step in range(int((last - first).max()) + 1):
+            j = np.minimum(first + step, last)
+            ux, uy = self._ux[j], self._uy[j]
+            np.subtract(x, self._ax[j], out=rel_x)
+            np.subtract(y, self._ay[j], out=rel_y)
+            np.multiply(rel_x, ux, out=along)  # along = rel_x ux + rel_y uy, clamped to the segment
+            np.add(along, np.multiply(rel_y, uy, out=dy), out=along)
+            np.minimum(np.maximum(along, 0.0, out=along), self._len[j], out=along)
+            np.subtract(rel_x, np.multiply(along, ux, out=dx), out=dx)
+            np.subtract(rel_y, np.multiply(along, uy, out=dy), out=dy)
+            np.add(np.multiply(dx, dx, out=d_sq), np.multiply(dy, dy, out=dy), out=d_sq)
+            np.less(d_sq, best_sq, out=better)
+            np.copyto(best_sq, d_sq, where=better)
+            np.copyto(best_s, np.add(along, self._start[j], out=along), where=better)
+        return best_sq, best_s
 
 
 def _closest_on_segments(x: Array, y: Array, lo: int, hi: int, first: IntArray, last: IntArray,

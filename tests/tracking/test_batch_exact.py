@@ -318,7 +318,7 @@ def robot_walks(n_steps: int) -> list[list[tuple[float, float]]]:
 ELL = [(0.0, 0.0), (4.0, 0.0), (4.0, 4.0)]
 
 
-@pytest.mark.usefixtures("both_distance_searches")
+@pytest.mark.usefixtures("each_distance_search")
 @pytest.mark.parametrize(("tau_s", "tau2_m"), [(0.0, 0.0), (0.5, 0.8)])
 def test_each_candidate_on_a_waypoint_path_is_its_own_scalar_path(tau_s: float, tau2_m: float) -> None:
     scalars = [WaypointPath(ELL, 1.0, tau_s, tau2_m) for _ in range(3)]
@@ -331,7 +331,7 @@ def test_each_candidate_on_a_waypoint_path_is_its_own_scalar_path(tau_s: float, 
     assert states[0][0][:5] == (0.0, 0.0, 0.0, 0.0 if tau_s > 0.0 else 1.0, 0.0)  # the start ramp at t = 0
 
 
-@pytest.mark.usefixtures("both_distance_searches")
+@pytest.mark.usefixtures("each_distance_search")
 def test_a_waypoint_path_keeping_some_candidates_runs_them_on_as_before() -> None:
     scalars = [WaypointPath(ELL, 1.0, 0.5, 0.8) for _ in range(3)]
     batched = batch_reference(WaypointPath(ELL, 1.0, 0.5, 0.8), 3, 0.1, 80)
@@ -614,7 +614,7 @@ def test_a_planned_path_without_speed_smoothing_takes_its_target_at_once() -> No
                 robot_walks(60))
 
 
-@pytest.mark.usefixtures("both_distance_searches")
+@pytest.mark.usefixtures("each_distance_search")
 def test_the_distance_window_defaults_to_the_scalar_trackers_3_m() -> None:
     # A path that comes back 3.5 m of arc after a short first segment: the rover's closest point
     # jumps to the way back, then it is 1 cm off the first segment, which a 3 m window leaves out.
@@ -657,7 +657,7 @@ def test_planned_paths_of_one_batch_must_share_the_rovers_dynamics() -> None:
                           PlannedWaypointPath(SLANTED, 1.0, 0.5, slower)], 2, which=np.array([0, 1]))
 
 
-@pytest.mark.usefixtures("both_distance_searches")
+@pytest.mark.usefixtures("each_distance_search")
 def test_candidates_measured_against_different_paths_each_get_their_trackers_distance() -> None:
     first = Polyline([(0.0, 0.0), (6.0, 0.0), (6.0, 1.0), (0.0, 1.0)])
     second = Polyline(SLANTED)
@@ -698,7 +698,7 @@ def test_a_reference_without_a_batch_form_is_refused_by_name() -> None:
 # --- the distance to the path ---------------------------------------------------------------------------
 
 
-@pytest.mark.usefixtures("both_distance_searches")
+@pytest.mark.usefixtures("each_distance_search")
 def test_each_candidates_distance_to_the_path_is_the_scalar_trackers() -> None:
     # A path that comes back past its start: the window keeps each rover on its own part.
     path = Polyline([(0.0, 0.0), (6.0, 0.0), (6.0, 1.0), (0.0, 1.0), (0.0, 0.6), (3.0, 0.6)])
@@ -717,7 +717,7 @@ def test_each_candidates_distance_to_the_path_is_the_scalar_trackers() -> None:
     assert got[1] == pytest.approx(math.hypot(0.95, 0.17), **EXACT)
 
 
-@pytest.mark.usefixtures("both_distance_searches")
+@pytest.mark.usefixtures("each_distance_search")
 def test_the_distance_of_the_candidates_kept_follows_their_own_closest_points() -> None:
     path = Polyline([(0.0, 0.0), (4.0, 0.0), (4.0, 1.0), (0.0, 1.0)])
     distance = BatchPathDistance(path, 3, window_m=1.0)
@@ -734,7 +734,7 @@ def test_the_distance_of_the_candidates_kept_follows_their_own_closest_points() 
             assert got[i] == pytest.approx(abs(tracker.project(*p).distance_m), **EXACT)
 
 
-@pytest.mark.usefixtures("both_distance_searches")
+@pytest.mark.usefixtures("each_distance_search")
 def test_rows_on_a_short_path_and_on_a_long_one_are_each_measured_as_their_tracker_does() -> None:
     # The rows of the short path (4 segments) have few segments in their windows; those of the
     # figure-eight (64) many: searched one segment at a time where it can be, the first run is

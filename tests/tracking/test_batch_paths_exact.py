@@ -410,7 +410,7 @@ def _lead_one_rover_leave_the_other(scalars: list[WaypointPath], batched: BatchW
         rover = (float(got.x_m[0]), float(got.y_m[0]))  # on its desired point
 
 
-@pytest.mark.usefixtures("both_distance_searches")
+@pytest.mark.usefixtures("each_distance_search")
 def test_a_rover_searches_only_its_own_segments_when_another_searches_more() -> None:
     # Rover 0 keeps up with its desired point, rover 1 waits at the start: rover 0 searches its one
     # segment while rover 1 searches three. Then rover 0 stands 10 cm beside the last segment,
@@ -442,7 +442,7 @@ def test_a_rover_on_the_planned_path_searches_only_its_own_pieces_when_another_s
 # --- the distance to the path: a point that jumps ------------------------------------------------------------
 
 
-@pytest.mark.usefixtures("both_distance_searches")
+@pytest.mark.usefixtures("each_distance_search")
 def test_a_point_that_jumps_across_the_origin_is_measured_against_every_segment_again() -> None:
     # A square about the origin, every segment within the window: after the first search a row
     # measures only its anchor and the anchor's neighbours while it cannot have left them. Each
@@ -476,7 +476,7 @@ def measure_both(path: Polyline, window_m: float, walks: Sequence[Sequence[tuple
     return distance
 
 
-@pytest.mark.usefixtures("both_distance_searches")
+@pytest.mark.usefixtures("each_distance_search")
 def test_a_segment_that_comes_into_the_window_is_measured_as_soon_as_it_does() -> None:
     # The path comes back to 5 cm above its own third segment; the 2.4 m window about the rover's
     # last closest point leaves that return out until the rover has moved 20 cm on (forward) or
@@ -490,7 +490,17 @@ def test_a_segment_that_comes_into_the_window_is_measured_as_soon_as_it_does() -
         assert distance.distance(arr([1.7]), arr([0.1]))[0] == pytest.approx(0.065 / math.hypot(1.3, 0.95), **EXACT)
 
 
-@pytest.mark.usefixtures("both_distance_searches")
+@pytest.mark.usefixtures("each_distance_search")
+def test_a_rover_with_fewer_segments_in_its_window_than_another_measures_only_its_own() -> None:
+    # The path of the test above, a 2 m window. Rover 0 at arc length 1.5 has segments 0..3 in its
+    # window; rover 1 at 2.5 has all five. Rover 0 then moves under the way back (4 cm below it,
+    # 10 cm above the first leg): still out of its window, the way back is not its closest point.
+    path = Polyline([(0.0, 0.0), (1.0, 0.0), (2.0, 0.0), (3.0, 0.0), (3.0, 1.0), (1.7, 0.05)])
+    distance = measure_both(path, 2.0, [[(1.5, 0.1), (1.7, 0.1)], [(2.5, -0.1), (2.5, -0.1)]])
+    assert distance.s_m[0] == pytest.approx(1.7, **EXACT)
+
+
+@pytest.mark.usefixtures("each_distance_search")
 def test_a_point_equally_far_from_the_anchors_two_neighbours_takes_the_first() -> None:
     # A U: anchored on its bottom, the rover moves up between the legs, 1 m from each: the first
     # (the left leg, arc length 0.5) is its closest point, as in the scalar tracker.
@@ -499,7 +509,7 @@ def test_a_point_equally_far_from_the_anchors_two_neighbours_takes_the_first() -
     assert distance.s_m[0] == pytest.approx(0.5, **EXACT)
 
 
-@pytest.mark.usefixtures("both_distance_searches")
+@pytest.mark.usefixtures("each_distance_search")
 def test_a_point_that_moved_just_past_half_the_margin_is_searched_in_full() -> None:
     # Anchored on the bottom (0.2 m away), with the top 0.8 m away: a margin of 0.6 m. The rover
     # moves straight up by 0.3 m and 0.2 picometres: the top is then 0.4 pm nearer than the
