@@ -530,23 +530,29 @@ class BatchPlannedPath:
         return self._offset[index] + j, position - j
 
     def _pose_kappa_at(self, s_m: Array, want_pose: bool = True, want_kappa: bool = True,
-                       hint: IntArray | None = None) -> tuple[Array, Array, Array, Array]:
+                       hint: IntArray | None = None,
+                       piece: IntArray | None = None) -> tuple[Array, Array, Array, Array]:
         """``(x, y, theta, kappa)`` on the smoothed path at ``s_m`` (clamped); what is not wanted
-        is left empty. ``hint``: a piece near each row's (found faster from there)."""
+        is left empty. ``hint``: a piece near each row's (found faster from there); ``piece``: each
+        row's own (of the clamped ``s_m``: not searched again)."""
         s_m = np.minimum(np.maximum(s_m, 0.0), self._len_row)
-        index = self._piece_of(s_m, hint)
+        index = self._piece_of(s_m, hint) if piece is None else piece
         along = s_m - self._s_start[index]
         g, f = self._corner_point(index, along)
+        g_next = g + 1
         corner = self._is_corner[index]
+
+        def between(samples: Array) -> Array:  # the corner's samples about each row, interpolated
+            at = samples[g]
+            return np.asarray(at + f * (samples[g_next] - at), dtype=np.float64)
+
         x = y = th = kappa = _EMPTY
         if want_pose:
-            xs, ys, ts = self._xs, self._ys, self._thetas
-            x = np.where(corner, xs[g] + f * (xs[g + 1] - xs[g]), self._x0[index] + along * self._cos0[index])
-            y = np.where(corner, ys[g] + f * (ys[g + 1] - ys[g]), self._y0[index] + along * self._sin0[index])
-            th = np.where(corner, ts[g] + f * (ts[g + 1] - ts[g]), self._heading0[index])
+            x = np.where(corner, between(self._xs), self._x0[index] + along * self._cos0[index])
+            y = np.where(corner, between(self._ys), self._y0[index] + along * self._sin0[index])
+            th = np.where(corner, between(self._thetas), self._heading0[index])
         if want_kappa:
-            ks = self._kappas
-            kappa = np.where(corner, ks[g] + f * (ks[g + 1] - ks[g]), self._kappa0[index])
+            kappa = np.where(corner, between(self._kappas), self._kappa0[index])
         return x, y, th, kappa
 
     def _project_robot(self, x: Array, y: Array) -> None:
@@ -706,14 +712,15 @@ class BatchPlannedPath:
 
     def _planned_speed(self, s_m: Array, shift: float | Array, length: float | Array, base: int | IntArray,
                        top: int | IntArray, lo: int | IntArray, hi: int | IntArray,
-                       hint: IntArray | None = None) -> Array:
+                       hint: IntArray | None = None, interval: IntArray | None = None) -> Array:
+        """``interval``: each row's interval of the speed table, known (not searched again)."""
         a, lag = self.limits.max_accel_mps2, self.limits.actuator_lag_s
         speed = _braking_speed(length - s_m, 0.0, a, lag)
-        if hint is not None:
+        if interval is None and hint is not None:
             interval = _settle(self._speed_bounds, s_m, hint, lo, hi)
-        elif self._multi:
+        elif interval is None and self._multi:
             interval = _search_rows(self._speed_bounds, self._speed_bounds_shifted, s_m, shift, lo, hi)
-        else:
+        elif interval is None:
             interval = np.clip(np.searchsorted(self._speed_bounds, s_m, side="right") - 1, lo, hi)
         candidates = self._speed_pieces[interval]
         for column in range(candidates.shape[1]):
@@ -753,7 +760,7 @@ class BatchPlannedPath:
         self._d_interval = _settle(self._speed_bounds, self.s_d_m, self._d_interval, self._interval_lo,
                                    self._interval_hi)
         planned = np.minimum(self._planned_speed(ahead_m, *figures, hint=self._d_interval),
-                             self._planned_speed(self.s_d_m, *figures, hint=self._d_interval))
+                             self._planned_speed(self.s_d_m, *figures, interval=self._d_interval))
         target = planned * _start_ramp(t_s, self.tau_s) * lead_factor
         if smoothing_s <= 0.0:
             self._v_r = target
@@ -762,7 +769,7 @@ class BatchPlannedPath:
         self._d_piece = self._piece_of(np.minimum(np.maximum(self.s_d_m, 0.0), length), self._d_piece)
         _, _, _, kappa = self._pose_kappa_at(np.minimum(self.s_d_m + self._v_r * self.kappa_ahead_s, length),
                                              want_pose=False, hint=self._d_piece)
-        x, y, th, _ = self._pose_kappa_at(self.s_d_m, want_kappa=False, hint=self._d_piece)
+        x, y, th, _ = self._pose_kappa_at(self.s_d_m, want_kappa=False, piece=self._d_piece)
         return BatchDesired(x, y, th, self._v_r, self._v_r * kappa, self.s_d_m >= length)
 
 
