@@ -6,7 +6,8 @@ Prints:
    best of 5 (target >= 1000x real time), and its steps per second: the baseline;
 2. the batch runner (sim/batch.py) on the first 4 s of paper-discrete (section V's reference, the
    ideal plant) for N = 1 ... 100,000 candidates: candidate-steps per second (candidate-steps =
-   candidates x 10 ms steps; target >= 10 million on one core) and the ratio to the scalar baseline;
+   candidates x 10 ms steps; target >= 10 million on one core) and the ratio to the scalar baseline,
+   and the same per second of CPU time (less moved by the load of a shared machine);
 3. the same on the daemon's own setting: the planned reference (speed profile) on the demo loop,
    the realistic plant (50 ms lag, wheel limits, slip, encoder noise, odometry);
 4. with ``--tune``: ``neurotrack tune`` on config/rover-can.yaml (target: >= 10,000 candidates x
@@ -152,17 +153,20 @@ def planned_demo() -> Scenario:
                     goal_tolerance_m=0.05, odometry=True)
 
 
-def batch_rate(make: object, n: int) -> float:
-    """Candidate-steps per second of N identical candidates over the first WINDOW_S seconds, best of 3
+def batch_rate(make: object, n: int) -> tuple[float, float]:
+    """Candidate-steps per second of wall time and of CPU time (the CPU time moves less with the
+    load of a shared machine) of N identical candidates over the first WINDOW_S seconds, best of 3
     (of 1 for the largest N)."""
     assert callable(make)
-    best = 0.0
+    best, best_cpu = 0.0, 0.0
     for _ in range(3 if n <= 10_000 else 1):
         run = dataclasses.replace(batch_run_of(make(), n), duration_s=WINDOW_S)
-        started = time.perf_counter()
+        started, cpu_started = time.perf_counter(), time.process_time()
         result = run_batch(run)
-        best = max(best, result.candidate_steps / (time.perf_counter() - started))
-    return best
+        elapsed, cpu_s = time.perf_counter() - started, time.process_time() - cpu_started
+        best = max(best, result.candidate_steps / elapsed)
+        best_cpu = max(best_cpu, result.candidate_steps / max(cpu_s, 1e-9))
+    return best, best_cpu
 
 
 def main() -> None:
@@ -185,13 +189,13 @@ def main() -> None:
     for title, make in (("paper-discrete (section V reference, ideal plant)", paper_discrete),
                         ("demo loop, planned reference, realistic plant + odometry", planned_demo)):
         print(f"batch runner, {title}, first {WINDOW_S:g} s:")
-        print(f"{'N':>8} {'M cand-steps/s':>15} {'x scalar':>10}")
+        print(f"{'N':>8} {'M cand-steps/s':>15} {'x scalar':>10} {'(per CPU s)':>12}")
         best_n, best_rate = 1, 0.0
         for n in sizes:
-            rate = batch_rate(make, n)
+            rate, cpu_rate = batch_rate(make, n)
             if rate > best_rate:
                 best_n, best_rate = n, rate
-            print(f"{n:>8} {rate / 1e6:>15.4f} {rate / scalar_steps_per_s:>10.2f}")
+            print(f"{n:>8} {rate / 1e6:>15.4f} {rate / scalar_steps_per_s:>10.2f} {cpu_rate / 1e6:>12.4f}")
         verdict = "met" if best_rate >= 10e6 else f"missed by {10e6 / best_rate:.1f}x"
         print(f"best: {best_rate / 1e6:.2f} M candidate-steps/s at N = {best_n}; target >= 10 M: {verdict}")
         print()
