@@ -189,21 +189,19 @@ def apply_limits(v_c: Array, w_c: Array, v_prev: Array, w_prev: Array, dt_s: flo
     if limits.min_turn_radius_m > 0.0:  # the curvature's own limit first, as the scalar one
         radius = limits.min_turn_radius_m
         w_c = np.where(np.abs(w_c) * radius > np.abs(v_c), np.copysign(np.abs(v_c) / radius, w_c), w_c)
-    # A zero speed or change divides by zero where np.where then keeps 1.0: no warning for it.
-    with np.errstate(divide="ignore"):
+    # Each "if |x| > limit: scale = min(scale, limit / |x|)" of the scalar is scale = fmin(scale,
+    # limit / |x|): where |x| <= limit the quotient is >= 1 (division rounds monotonically), and
+    # where it is 0 / 0, inf / inf or NaN (the scalar's comparison false), fmin keeps the other.
+    with np.errstate(divide="ignore", invalid="ignore"):
         abs_v, abs_w = np.abs(v_c), np.abs(w_c)
-        scale = np.where(abs_v > limits.max_speed_mps, np.minimum(1.0, limits.max_speed_mps / abs_v), 1.0)
-        scale = np.where(abs_w > limits.max_turn_rate_radps,
-                         np.minimum(scale, limits.max_turn_rate_radps / abs_w), scale)
+        scale = np.fmin(1.0, limits.max_speed_mps / abs_v)
+        np.fmin(scale, limits.max_turn_rate_radps / abs_w, out=scale)
         fastest_wheel_radps = (abs_v + 0.5 * limits.track_width_m * abs_w) / limits.wheel_radius_m
-        scale = np.where(fastest_wheel_radps > limits.max_wheel_speed_radps,
-                         np.minimum(scale, limits.max_wheel_speed_radps / fastest_wheel_radps), scale)
+        np.fmin(scale, limits.max_wheel_speed_radps / fastest_wheel_radps, out=scale)
         v_sat, w_sat = v_c * scale, w_c * scale
         dv, dw = v_sat - v_prev, w_sat - w_prev
-        abs_dv, abs_dw = np.abs(dv), np.abs(dw)
-        room_v, room_w = limits.max_accel_mps2 * dt_s, limits.max_ang_accel_radps2 * dt_s
-        fraction = np.where(abs_dv > room_v, np.minimum(1.0, room_v / abs_dv), 1.0)
-        fraction = np.where(abs_dw > room_w, np.minimum(fraction, room_w / abs_dw), fraction)
+        fraction = np.fmin(1.0, limits.max_accel_mps2 * dt_s / np.abs(dv))
+        np.fmin(fraction, limits.max_ang_accel_radps2 * dt_s / np.abs(dw), out=fraction)
     limited = fraction < 1.0
     return (np.where(limited, v_prev + fraction * dv, v_sat), np.where(limited, w_prev + fraction * dw, w_sat))
 

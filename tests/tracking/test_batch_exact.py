@@ -527,6 +527,26 @@ def test_the_closest_point_on_a_corner_at_the_origin_is_the_scalar_one() -> None
         assert (got.x_m[i], got.y_m[i]) == pytest.approx((want.pose.x_m, want.pose.y_m), **EXACT), i
 
 
+@pytest.mark.parametrize("dt", [0.0, 0.1])
+def test_commands_at_rest_and_a_zero_step_are_limited_as_the_scalar_limiter_does(dt: float) -> None:
+    # 0 / 0 and inf / inf where a limit is compared with nothing to limit (at rest, no step, no
+    # bound): the scalar's comparison is false there, and so nothing acts; over no time (dt = 0)
+    # a command that moves cannot move at all.
+    cases = [(0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 10.0, 2.0, 5.0), (0.0, 0.0, 0.0, 0.0, INF, INF, INF, INF, INF),
+             (0.5, -1.0, 0.0, 0.0, 1.0, 2.0, 10.0, 2.0, 5.0), (0.5, -1.0, 0.5, -1.0, 1.0, 2.0, 10.0, 2.0, 5.0),
+             (0.5, 1.0, 0.2, 0.0, INF, INF, INF, INF, 5.0), (0.0, 1.0, 0.0, 1.0, 1.0, 2.0, INF, 2.0, INF)]
+    columns = [arr([case[i] for case in cases]) for i in range(9)]
+    limits = BatchLimits(*columns[4:], wheel_radius_m=0.1, track_width_m=0.5)
+    v, w = batch.apply_limits(columns[0], columns[1], columns[2], columns[3], dt, limits)
+    for i, case in enumerate(cases):
+        scalar_limits = RoverLimits(*case[4:], wheel_radius_m=0.1, track_width_m=0.5)
+        want = apply_limits(case[0], case[1], Twist2D(case[2], case[3]), dt, scalar_limits).twist
+        assert (v[i], w[i]) == (want.v_mps, want.w_radps), f"case {i}"
+    if dt == 0.0:  # the ones that would move stay where they were
+        assert (v[2], w[2]) == (0.0, 0.0)
+        assert (v[4], w[4]) == (0.2, 0.0)
+
+
 def test_each_candidate_keeps_to_the_turning_radius_as_the_scalar_limiter_does() -> None:
     # A car's steering: |w| <= |v| / radius, then the other limits. 0.5 m/s at 2 rad/s with a
     # 0.5 m radius: w down to 1 rad/s, signs kept; at rest it cannot turn at all.
