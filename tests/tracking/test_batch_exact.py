@@ -774,3 +774,12 @@ def test_rows_on_a_short_path_and_on_a_long_one_are_each_measured_as_their_track
             projection = tracker.project(*walks[i])
             assert got[i] == pytest.approx(abs(projection.distance_m), **EXACT), (k, i)
             assert distance.s_m[i] == pytest.approx(projection.s_m, **EXACT), (k, i)
+
+
+def test_the_chord_factor_is_the_scalar_arcs_sin_h_over_h_to_rounding_on_and_off_its_series() -> None:
+    # sin(h) / h by its series up to |h| = 0.1, by the sine beyond: within a rounding of 1 of the
+    # scalar's either way; 1 at 0 and below the scalar's own 1e-6 switch to 1 - h^2 / 6.
+    h = np.concatenate([np.linspace(-0.1, 0.1, 2001), [0.0, 1e-7, -3e-7, 0.1000001, 0.25, -0.5, 1.0, 2.5, -3.0]])
+    got = batch._sinc(h)
+    want = [1.0 - x * x / 6.0 if abs(x) < 1e-6 else math.sin(x) / x for x in h.tolist()]
+    np.testing.assert_allclose(got, want, rtol=2.3e-16, atol=0.0)

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 import numpy as np
 import pytest
 
-from service.tracking.batch import BatchPathDistance, BatchPlannedPath, BatchWaypointPath
+from service.tracking.batch import _BLOCK, BatchPathDistance, BatchPlannedPath, BatchWaypointPath
 from service.tracking.geometry import PathTracker, Polyline
 from service.tracking.paths import PlannedWaypointPath, WaypointPath
 from service.tracking.speed_profile import CornerPiece, ProfileLimits, planned_speed_mps
@@ -279,7 +279,7 @@ def test_every_search_window_of_a_corner_holds_its_own_samples_then_copies_of_it
         xs, ys = np.array(piece.xs), np.array(piece.ys)
         for j in range(xs.size):
             row = batched._padded_offset[index] + j
-            want = np.minimum(np.arange(j, j + 48), xs.size - 1)
+            want = np.minimum(np.arange(j, j + 3 * _BLOCK), xs.size - 1)
             assert batched._window_x[row].tolist() == xs[want].tolist()
             assert batched._window_y[row].tolist() == ys[want].tolist()
 
