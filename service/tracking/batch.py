@@ -899,11 +899,15 @@ class BatchPathDistance:
     def distance(self, x: Array, y: Array) -> Array:
         """The unsigned distance of each ``(x, y)`` to the path; moves each closest point on.
 
-        Exact, and mostly cheap: after a search of a row's whole window, the row is anchored at
-        the closest segment, with the margin by which every segment of the window but the anchor
-        and its two neighbours is farther. A point that moves by ``d`` changes each distance by at
-        most ``d``: until the row has moved by half that margin in all (and while its window keeps
-        the same segments), its closest segment is among those three, and only they are measured."""
+        Exact, and mostly cheap, three ways. A large run of rows on one polyline with few segments
+        in its windows is measured one segment at a time (:meth:`_measure_direct`); a row of a
+        smaller run with few segments in its own window measures them, gathered
+        (:meth:`_closest_gathered`). Any other row is anchored: after a search of its whole
+        window, it is anchored at the closest segment, with the margin by which every segment of
+        the window but the anchor and its two neighbours is farther. A point that moves by ``d``
+        changes each distance by at most ``d``: until the row has moved by half that margin in all
+        (and while its window keeps the same segments), its closest segment is among those three,
+        and only they are measured."""
         if self._first:
             first, last = self._ref_base[self._which], self._ref_top[self._which]
             self._anchor, self._margin_m = first.copy(), np.zeros(x.size)
