@@ -11,6 +11,7 @@ The lock-step runner that drives this against a batched plant is :mod:`sim.batch
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -30,12 +31,17 @@ BoolArray = npt.NDArray[np.bool_]
 
 ControllerKind = Literal["discrete", "neurodynamic", "backstepping"]
 _TWO_PI = 2.0 * math.pi
-_SMALL_DTHETA_RAD = 1e-6  # as service.tracking.kinematics
 #: Samples per block in the search for the closest point of a corner's curve.
 _BLOCK = 16
 #: The longest interval of arc length over which the planned speed's pieces are sorted out.
 _SPEED_INTERVAL_M = 0.1
 _EMPTY: Array = np.empty(0)
+#: Up to this many segments in a window, a run of at least :data:`_DIRECT_MIN_ROWS` rows on one
+#: path is measured against each segment in turn, its figures scalars (no gathers): cheaper than
+#: the anchored search's gathers, once the rows are enough to outweigh a dozen numpy calls per
+#: segment (measured: at 150 rows a run it is twice the anchored search's time; at 1500 even).
+_DIRECT_SEGMENTS = 8
+_DIRECT_MIN_ROWS = 1500
 
 
 def wrap_angle_rad(angle_rad: Array) -> Array:
@@ -183,21 +189,19 @@ def apply_limits(v_c: Array, w_c: Array, v_prev: Array, w_prev: Array, dt_s: flo
     if limits.min_turn_radius_m > 0.0:  # the curvature's own limit first, as the scalar one
         radius = limits.min_turn_radius_m
         w_c = np.where(np.abs(w_c) * radius > np.abs(v_c), np.copysign(np.abs(v_c) / radius, w_c), w_c)
-    # A zero speed or change divides by zero where np.where then keeps 1.0: no warning for it.
-    with np.errstate(divide="ignore"):
+    # Each "if |x| > limit: scale = min(scale, limit / |x|)" of the scalar is scale = fmin(scale,
+    # limit / |x|): where |x| <= limit the quotient is >= 1 (division rounds monotonically), and
+    # where it is 0 / 0, inf / inf or NaN (the scalar's comparison false), fmin keeps the other.
+    with np.errstate(divide="ignore", invalid="ignore"):
         abs_v, abs_w = np.abs(v_c), np.abs(w_c)
-        scale = np.where(abs_v > limits.max_speed_mps, np.minimum(1.0, limits.max_speed_mps / abs_v), 1.0)
-        scale = np.where(abs_w > limits.max_turn_rate_radps,
-                         np.minimum(scale, limits.max_turn_rate_radps / abs_w), scale)
+        scale = np.fmin(1.0, limits.max_speed_mps / abs_v)
+        np.fmin(scale, limits.max_turn_rate_radps / abs_w, out=scale)
         fastest_wheel_radps = (abs_v + 0.5 * limits.track_width_m * abs_w) / limits.wheel_radius_m
-        scale = np.where(fastest_wheel_radps > limits.max_wheel_speed_radps,
-                         np.minimum(scale, limits.max_wheel_speed_radps / fastest_wheel_radps), scale)
+        np.fmin(scale, limits.max_wheel_speed_radps / fastest_wheel_radps, out=scale)
         v_sat, w_sat = v_c * scale, w_c * scale
         dv, dw = v_sat - v_prev, w_sat - w_prev
-        abs_dv, abs_dw = np.abs(dv), np.abs(dw)
-        room_v, room_w = limits.max_accel_mps2 * dt_s, limits.max_ang_accel_radps2 * dt_s
-        fraction = np.where(abs_dv > room_v, np.minimum(1.0, room_v / abs_dv), 1.0)
-        fraction = np.where(abs_dw > room_w, np.minimum(fraction, room_w / abs_dw), fraction)
+        fraction = np.fmin(1.0, limits.max_accel_mps2 * dt_s / np.abs(dv))
+        np.fmin(fraction, limits.max_ang_accel_radps2 * dt_s / np.abs(dw), out=fraction)
     limited = fraction < 1.0
     return (np.where(limited, v_prev + fraction * dv, v_sat), np.where(limited, w_prev + fraction * dw, w_sat))
 
@@ -218,13 +222,28 @@ def integrate_arc(x_m: Array, y_m: Array, theta_rad: Array, v_mps: Array, w_radp
     """The unicycle (2) moved exactly along its arc, as :func:`service.tracking.kinematics.integrate_arc`."""
     dtheta_rad = w_radps * dt_s
     half = 0.5 * dtheta_rad
-    small = np.abs(half) < _SMALL_DTHETA_RAD
-    with np.errstate(invalid="ignore", divide="ignore"):
-        chord_factor = np.where(small, 1.0 - half * half / 6.0, np.sin(half) / half)
-    distance_m = v_mps * dt_s * chord_factor
+    distance_m = v_mps * dt_s * _sinc(half)
     mean_heading_rad = theta_rad + half
     return (x_m + distance_m * np.cos(mean_heading_rad), y_m + distance_m * np.sin(mean_heading_rad),
             wrap_angle_rad(theta_rad + dtheta_rad))
+
+
+#: Up to this half heading change, ``sin(h) / h`` is its Taylor series to ``h^8`` (the next term,
+#: ``h^10 / 11!``, is below 3e-18 there: under half a rounding of 1).
+_SINC_SERIES_RAD = 0.1
+
+
+def _sinc(half_rad: Array) -> Array:
+    """``sin(h) / h`` (1 at 0), as the scalar ``integrate_arc``'s chord factor to rounding: by its
+    series where ``|h| <= 0.1`` (a step's heading change, nearly always: five passes, no sine), by
+    ``np.sin`` elsewhere."""
+    h_sq = half_rad * half_rad
+    sinc = 1.0 - h_sq / 6.0 * (1.0 - h_sq / 20.0 * (1.0 - h_sq / 42.0 * (1.0 - h_sq / 72.0)))
+    wide = np.flatnonzero(~(np.abs(half_rad) <= _SINC_SERIES_RAD))
+    if wide.size:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            sinc[wide] = np.sin(half_rad[wide]) / half_rad[wide]
+    return np.asarray(sinc, dtype=np.float64)
 
 
 # --- references ----------------------------------------------------------------------------------
@@ -330,6 +349,13 @@ class BatchWaypointPath:
         last = np.maximum(self._d_segment, first)
         best_sq = np.full(x.shape, np.inf)
         best_s, best_index = self.s_robot_m.copy(), first.copy()
+        lo, hi = int(first.min()), int(last.max())
+        if hi - lo + 1 <= _DIRECT_SEGMENTS and x.size >= _DIRECT_MIN_ROWS:  # one at a time, no gathers
+            _closest_on_segments(x, y, lo, hi, first, last,
+                                 (self._ax, self._ay, self._ux, self._uy, self._len, self._start), best_sq, best_s,
+                                 best_index)
+            self.s_robot_m, self._robot_segment = best_s, best_index
+            return
         top = self._len.size - 1
         for step in range(int((last - first).max()) + 1):
             index = np.minimum(first + step, top)
@@ -502,23 +528,29 @@ class BatchPlannedPath:
         return self._offset[index] + j, position - j
 
     def _pose_kappa_at(self, s_m: Array, want_pose: bool = True, want_kappa: bool = True,
-                       hint: IntArray | None = None) -> tuple[Array, Array, Array, Array]:
+                       hint: IntArray | None = None,
+                       piece: IntArray | None = None) -> tuple[Array, Array, Array, Array]:
         """``(x, y, theta, kappa)`` on the smoothed path at ``s_m`` (clamped); what is not wanted
-        is left empty. ``hint``: a piece near each row's (found faster from there)."""
+        is left empty. ``hint``: a piece near each row's (found faster from there); ``piece``: each
+        row's own (of the clamped ``s_m``: not searched again)."""
         s_m = np.minimum(np.maximum(s_m, 0.0), self._len_row)
-        index = self._piece_of(s_m, hint)
+        index = self._piece_of(s_m, hint) if piece is None else piece
         along = s_m - self._s_start[index]
         g, f = self._corner_point(index, along)
+        g_next = g + 1
         corner = self._is_corner[index]
+
+        def between(samples: Array) -> Array:  # the corner's samples about each row, interpolated
+            at = samples[g]
+            return np.asarray(at + f * (samples[g_next] - at), dtype=np.float64)
+
         x = y = th = kappa = _EMPTY
         if want_pose:
-            xs, ys, ts = self._xs, self._ys, self._thetas
-            x = np.where(corner, xs[g] + f * (xs[g + 1] - xs[g]), self._x0[index] + along * self._cos0[index])
-            y = np.where(corner, ys[g] + f * (ys[g + 1] - ys[g]), self._y0[index] + along * self._sin0[index])
-            th = np.where(corner, ts[g] + f * (ts[g + 1] - ts[g]), self._heading0[index])
+            x = np.where(corner, between(self._xs), self._x0[index] + along * self._cos0[index])
+            y = np.where(corner, between(self._ys), self._y0[index] + along * self._sin0[index])
+            th = np.where(corner, between(self._thetas), self._heading0[index])
         if want_kappa:
-            ks = self._kappas
-            kappa = np.where(corner, ks[g] + f * (ks[g + 1] - ks[g]), self._kappa0[index])
+            kappa = np.where(corner, between(self._kappas), self._kappa0[index])
         return x, y, th, kappa
 
     def _project_robot(self, x: Array, y: Array) -> None:
@@ -582,25 +614,39 @@ class BatchPlannedPath:
             cx, cy, r = self._blocks(i)
             self._block_cx[i, :cx.size], self._block_cy[i, :cy.size], self._block_r[i, :r.size] = cx, cy, r
         self._block_ids = np.arange(width)
-        self._window = np.arange(3 * _BLOCK)
+        # Each corner's samples followed by 3 blocks' worth of copies of its last one, as rows of
+        # three blocks from any sample on: a search window is one row of these (a contiguous copy),
+        # and past the corner's end it meets copies of the last sample, never the next piece's.
+        window = 3 * _BLOCK
+        padded_x, padded_y, self._padded_offset = [], [], np.zeros(n_pieces, dtype=np.int64)
+        at = 0
+        for i in corners:
+            xs, ys = self._corner_xy[i]  # type: ignore[misc]
+            self._padded_offset[i] = at
+            padded_x += [xs, np.full(window, xs[-1])]
+            padded_y += [ys, np.full(window, ys[-1])]
+            at += xs.size + window
+        self._window_x = np.lib.stride_tricks.sliding_window_view(
+            np.concatenate(padded_x) if padded_x else np.zeros(window), window)
+        self._window_y = np.lib.stride_tricks.sliding_window_view(
+            np.concatenate(padded_y) if padded_y else np.zeros(window), window)
 
     def _closest_samples(self, index: IntArray, px: Array, py: Array) -> IntArray:
         """The flat index of each point's closest sample of its own corner ``index``: the first
         smallest squared distance, as :meth:`CornerPiece.closest_along_m`'s loop finds it. Searched
         in the three blocks about the nearest block centre; a point for which any other block could
         hold a sample as close (by its centre's distance less its radius) is searched in full."""
-        xs, ys = self._xs, self._ys
         centre_dx, centre_dy = self._block_cx[index] - px[:, None], self._block_cy[index] - py[:, None]
         to_centre_sq = centre_dx * centre_dx + centre_dy * centre_dy
         nearest = np.argmin(to_centre_sq, axis=1)
         first_block = np.maximum(nearest - 1, 0)
-        offset = self._offset[index]
-        window = (np.minimum(first_block[:, None] * _BLOCK + self._window, (self._count[index] - 1)[:, None])
-                  + offset[:, None])
-        d_sq = (xs[window] - px[:, None]) ** 2 + (ys[window] - py[:, None]) ** 2
+        window_start = self._padded_offset[index] + first_block * _BLOCK
+        d_sq = (self._window_x[window_start] - px[:, None]) ** 2 + (self._window_y[window_start] - py[:, None]) ** 2
         pick = np.argmin(d_sq, axis=1)
         rows = np.arange(px.size)
-        best, best_sq = window[rows, pick], d_sq[rows, pick]
+        best_sq = d_sq[rows, pick]
+        # (a copy of the last sample past the end is the last sample: the first of them is picked)
+        best = np.minimum(first_block * _BLOCK + pick, self._count[index] - 1) + self._offset[index]
         blocks = self._block_ids
         in_window = (blocks >= first_block[:, None]) & (blocks <= first_block[:, None] + 2)
         # A block could hold a sample as close when its centre is within that distance plus its radius.
@@ -664,14 +710,15 @@ class BatchPlannedPath:
 
     def _planned_speed(self, s_m: Array, shift: float | Array, length: float | Array, base: int | IntArray,
                        top: int | IntArray, lo: int | IntArray, hi: int | IntArray,
-                       hint: IntArray | None = None) -> Array:
+                       hint: IntArray | None = None, interval: IntArray | None = None) -> Array:
+        """``interval``: each row's interval of the speed table, known (not searched again)."""
         a, lag = self.limits.max_accel_mps2, self.limits.actuator_lag_s
         speed = _braking_speed(length - s_m, 0.0, a, lag)
-        if hint is not None:
+        if interval is None and hint is not None:
             interval = _settle(self._speed_bounds, s_m, hint, lo, hi)
-        elif self._multi:
+        elif interval is None and self._multi:
             interval = _search_rows(self._speed_bounds, self._speed_bounds_shifted, s_m, shift, lo, hi)
-        else:
+        elif interval is None:
             interval = np.clip(np.searchsorted(self._speed_bounds, s_m, side="right") - 1, lo, hi)
         candidates = self._speed_pieces[interval]
         for column in range(candidates.shape[1]):
@@ -711,7 +758,7 @@ class BatchPlannedPath:
         self._d_interval = _settle(self._speed_bounds, self.s_d_m, self._d_interval, self._interval_lo,
                                    self._interval_hi)
         planned = np.minimum(self._planned_speed(ahead_m, *figures, hint=self._d_interval),
-                             self._planned_speed(self.s_d_m, *figures, hint=self._d_interval))
+                             self._planned_speed(self.s_d_m, *figures, interval=self._d_interval))
         target = planned * _start_ramp(t_s, self.tau_s) * lead_factor
         if smoothing_s <= 0.0:
             self._v_r = target
@@ -720,7 +767,7 @@ class BatchPlannedPath:
         self._d_piece = self._piece_of(np.minimum(np.maximum(self.s_d_m, 0.0), length), self._d_piece)
         _, _, _, kappa = self._pose_kappa_at(np.minimum(self.s_d_m + self._v_r * self.kappa_ahead_s, length),
                                              want_pose=False, hint=self._d_piece)
-        x, y, th, _ = self._pose_kappa_at(self.s_d_m, want_kappa=False, hint=self._d_piece)
+        x, y, th, _ = self._pose_kappa_at(self.s_d_m, want_kappa=False, piece=self._d_piece)
         return BatchDesired(x, y, th, self._v_r, self._v_r * kappa, self.s_d_m >= length)
 
 
@@ -807,8 +854,12 @@ class BatchPathDistance:
     polylines: candidate ``i`` measured against ``path[which[i]]``."""
 
     def __init__(self, path: Polyline | Sequence[Polyline], n: int, window_m: float = 3.0,
-                 which: IntArray | None = None) -> None:
+                 which: IntArray | None = None, direct_segments: int | None = None) -> None:
+        """``direct_segments``: the most segments a run of rows on one polyline is measured against
+        one segment at a time (see :meth:`_measure_direct`; a run of :data:`_DIRECT_MIN_ROWS` rows
+        or more); 0: always anchored; None: :data:`_DIRECT_SEGMENTS`."""
         paths = [path] if isinstance(path, Polyline) else list(path)
+        self.direct_segments = _DIRECT_SEGMENTS if direct_segments is None else direct_segments
         self._ax = np.array([p[0] for q in paths for p in q.points[:-1]])
         self._ay = np.array([p[1] for q in paths for p in q.points[:-1]])
         headings = np.array([h for q in paths for h in q.headings_rad])
@@ -819,6 +870,7 @@ class BatchPathDistance:
         self._ref_base = np.array([sum(counts[:i]) for i in range(len(paths))], dtype=np.int64)
         self._ref_top = self._ref_base + np.array(counts, dtype=np.int64) - 1
         self._which = np.zeros(n, dtype=np.int64) if which is None else np.asarray(which, dtype=np.int64)
+        self._runs = _runs_of(self._which)
         self.window_m = window_m
         self.s_m = np.zeros(n)
         self._first = True
@@ -830,6 +882,7 @@ class BatchPathDistance:
     def take(self, rows: IntArray) -> None:
         self.s_m = self.s_m[rows]
         self._which = self._which[rows]
+        self._runs = _runs_of(self._which)
         if not self._first:
             self._anchor, self._margin_m, self._moved_m = self._anchor[rows], self._margin_m[rows], self._moved_m[rows]
             self._span, self._x, self._y = self._span[rows], self._x[rows], self._y[rows]
@@ -846,31 +899,43 @@ class BatchPathDistance:
     def distance(self, x: Array, y: Array) -> Array:
         """The unsigned distance of each ``(x, y)`` to the path; moves each closest point on.
 
-        Exact, and mostly cheap: after a search of a row's whole window, the row is anchored at
-        the closest segment, with the margin by which every segment of the window but the anchor
-        and its two neighbours is farther. A point that moves by ``d`` changes each distance by at
-        most ``d``: until the row has moved by half that margin in all (and while its window keeps
-        the same segments), its closest segment is among those three, and only they are measured."""
+        Exact, and mostly cheap, three ways. A large run of rows on one polyline with few segments
+        in its windows is measured one segment at a time (:meth:`_measure_direct`); a row of a
+        smaller run with few segments in its own window measures them, gathered
+        (:meth:`_closest_gathered`). Any other row is anchored: after a search of its whole
+        window, it is anchored at the closest segment, with the margin by which every segment of
+        the window but the anchor and its two neighbours is farther. A point that moves by ``d``
+        changes each distance by at most ``d``: until the row has moved by half that margin in all
+        (and while its window keeps the same segments), its closest segment is among those three,
+        and only they are measured."""
         if self._first:
             first, last = self._ref_base[self._which], self._ref_top[self._which]
-            full = np.ones(x.shape, dtype=bool)
-            self._first = False
-            self._anchor, self._margin_m = first.copy(), np.zeros(len(x))
-            self._moved_m, self._span = np.zeros(len(x)), np.stack([first, last], axis=1)
+            self._anchor, self._margin_m = first.copy(), np.zeros(x.size)
+            self._moved_m = np.zeros(x.size)
         else:
             base, top = self._ref_base[self._which], self._ref_top[self._which]
             first = _settle(self._start, self.s_m - self.window_m, self._span[:, 0], base, top)
             last = _settle(self._start, self.s_m + self.window_m, self._span[:, 1], base, top)
+        best_sq: Array = np.empty(x.shape)
+        best_s: Array = np.empty(x.shape)
+        anchored = self._measure_direct(x, y, first, last, best_sq, best_s)
+        if anchored is None:  # (a row measured directly is searched in full when next anchored: no margin kept)
+            self._first = False
+            self._span, self._x, self._y = np.stack([first, last], axis=1), x.copy(), y.copy()
+            self.s_m = best_s
+            return np.asarray(np.sqrt(best_sq), dtype=np.float64)
+        if self._first:
+            full = np.ones(x.shape, dtype=bool)
+            self._first = False
+        else:
             self._moved_m += np.hypot(x - self._x, y - self._y)
             full = ~(2.0 * self._moved_m + 1e-12 < self._margin_m)
             full |= (first != self._span[:, 0]) | (last != self._span[:, 1])
-            self._span = np.stack([first, last], axis=1)
-        self._x, self._y = x.copy(), y.copy()
+        self._span, self._x, self._y = np.stack([first, last], axis=1), x.copy(), y.copy()
+        full &= anchored
         rows = np.arange(x.size)
-        best_sq: Array = np.empty(x.shape)
-        best_s: Array = np.empty(x.shape)
         # The anchored rows: the anchor and its neighbours within the window, in order (the first smallest wins).
-        near = np.flatnonzero(~full)
+        near = np.flatnonzero(anchored & ~full)
         if near.size:
             index = self._anchor[near, None] + np.arange(-1, 2)
             outside = (index < first[near, None]) | (index > last[near, None])
@@ -904,3 +969,100 @@ class BatchPathDistance:
             self._moved_m[again] = 0.0
         self.s_m = best_s
         return np.asarray(np.sqrt(best_sq), dtype=np.float64)
+
+    def _measure_direct(self, x: Array, y: Array, first: IntArray, last: IntArray, best_sq: Array,
+                        best_s: Array) -> BoolArray | None:
+        """Each run of rows on one polyline whose windows together hold at most ``direct_segments``
+        segments: measured against each of those segments in turn, in order (the first smallest
+        wins), the segment's figures scalars: a handful of passes over the run's rows per segment,
+        no gathers. Those rows' squared distances and arc lengths go into ``best_sq`` and ``best_s``,
+        and they will be searched in full when next anchored. Returns the rows left to the anchored
+        search (None: none)."""
+        anchored: BoolArray | None = None
+        for start, stop in self._runs:
+            lo = hi = 0
+            direct = stop - start >= _DIRECT_MIN_ROWS
+            if direct:
+                lo, hi = int(first[start:stop].min()), int(last[start:stop].max())
+                direct = hi - lo + 1 <= self.direct_segments
+            if not direct:
+                if anchored is None:
+                    anchored = np.zeros(x.size, dtype=bool)
+                anchored[start:stop] = True
+                continue
+            best_sq[start:stop] = np.inf
+            best_s[start:stop] = np.nan
+            _closest_on_segments(x[start:stop], y[start:stop], lo, hi, first[start:stop], last[start:stop],
+                                 (self._ax, self._ay, self._ux, self._uy, self._len, self._start),
+                                 best_sq[start:stop], best_s[start:stop])
+            self._margin_m[start:stop] = 0.0
+        if anchored is None:
+            return None
+        # The rows of small runs whose own windows are narrow: each row's segments in turn, gathered.
+        narrow = anchored & (last - first < self.direct_segments)
+        rows = np.flatnonzero(narrow)
+        if rows.size:
+            best_sq[rows], best_s[rows] = self._closest_gathered(x[rows], y[rows], first[rows], last[rows])
+            self._margin_m[rows] = 0.0
+            anchored &= ~narrow
+        return anchored if anchored.any() else None
+
+    def _closest_gathered(self, x: Array, y: Array, first: IntArray, last: IntArray) -> tuple[Array, Array]:
+        """Each point's squared distance to its own segments ``first..last`` and the arc length of
+        its closest point, the segments taken in order (the first smallest wins; past a row's last
+        segment its last is measured again, never closer), each one's figures gathered per row."""
+        best_sq, best_s = np.full(x.size, np.inf), np.full(x.size, np.nan)
+        rel_x, rel_y, along, dx, dy, d_sq = np.empty((6, x.size))
+        better = np.empty(x.size, dtype=bool)
+        for step in range(int((last - first).max()) + 1):
+            j = np.minimum(first + step, last)
+            ux, uy = self._ux[j], self._uy[j]
+            np.subtract(x, self._ax[j], out=rel_x)
+            np.subtract(y, self._ay[j], out=rel_y)
+            np.multiply(rel_x, ux, out=along)  # along = rel_x ux + rel_y uy, clamped to the segment
+            np.add(along, np.multiply(rel_y, uy, out=dy), out=along)
+            np.minimum(np.maximum(along, 0.0, out=along), self._len[j], out=along)
+            np.subtract(rel_x, np.multiply(along, ux, out=dx), out=dx)
+            np.subtract(rel_y, np.multiply(along, uy, out=dy), out=dy)
+            np.add(np.multiply(dx, dx, out=d_sq), np.multiply(dy, dy, out=dy), out=d_sq)
+            np.less(d_sq, best_sq, out=better)
+            np.copyto(best_sq, d_sq, where=better)
+            np.copyto(best_s, np.add(along, self._start[j], out=along), where=better)
+        return best_sq, best_s
+
+
+def _closest_on_segments(x: Array, y: Array, lo: int, hi: int, first: IntArray, last: IntArray,
+                         segments: tuple[Array, Array, Array, Array, Array, Array], best_sq: Array, best_s: Array,
+                         best_index: IntArray | None = None) -> None:
+    """Each point's closest point on its own segments ``first..last`` (within ``lo..hi``), in order
+    (the first smallest wins), as :meth:`Polyline.project`'s loop: one segment at a time, its
+    figures ``(ax, ay, ux, uy, length, start)`` scalars, a dozen in-place passes over the points
+    per segment. Where a segment is closer than ``best_sq``, it updates ``best_sq``, ``best_s``
+    (the arc length there) and ``best_index`` (in place)."""
+    ax, ay, ux, uy, length, start = segments
+    rel_x, rel_y, along, dx, dy, d_sq = np.empty((6, x.size))
+    better = np.empty(x.size, dtype=bool)
+    for j in range(lo, hi + 1):
+        u_x, u_y = ux[j], uy[j]
+        np.subtract(x, ax[j], out=rel_x)
+        np.subtract(y, ay[j], out=rel_y)
+        np.multiply(rel_x, u_x, out=along)  # along = rel_x ux + rel_y uy, clamped to the segment
+        np.add(along, np.multiply(rel_y, u_y, out=dy), out=along)
+        np.minimum(np.maximum(along, 0.0, out=along), length[j], out=along)
+        np.subtract(rel_x, np.multiply(along, u_x, out=dx), out=dx)
+        np.subtract(rel_y, np.multiply(along, u_y, out=dy), out=dy)
+        np.add(np.multiply(dx, dx, out=d_sq), np.multiply(dy, dy, out=dy), out=d_sq)
+        np.less(d_sq, best_sq, out=better)
+        if not (int(first.max()) <= j <= int(last.min())):  # a point whose segments leave j out
+            better &= (first <= j) & (j <= last)
+        np.copyto(best_sq, d_sq, where=better)
+        np.copyto(best_s, np.add(along, start[j], out=along), where=better)
+        if best_index is not None:
+            np.copyto(best_index, j, where=better)
+
+
+def _runs_of(which: IntArray) -> list[tuple[int, int]]:
+    """The runs of rows of one value of ``which``: ``(start, stop)`` each."""
+    edges = np.flatnonzero(np.diff(which)) + 1
+    bounds = [0, *edges.tolist(), int(which.size)]
+    return [(a, b) for a, b in itertools.pairwise(bounds) if b > a]

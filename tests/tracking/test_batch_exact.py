@@ -318,6 +318,7 @@ def robot_walks(n_steps: int) -> list[list[tuple[float, float]]]:
 ELL = [(0.0, 0.0), (4.0, 0.0), (4.0, 4.0)]
 
 
+@pytest.mark.usefixtures("each_distance_search")
 @pytest.mark.parametrize(("tau_s", "tau2_m"), [(0.0, 0.0), (0.5, 0.8)])
 def test_each_candidate_on_a_waypoint_path_is_its_own_scalar_path(tau_s: float, tau2_m: float) -> None:
     scalars = [WaypointPath(ELL, 1.0, tau_s, tau2_m) for _ in range(3)]
@@ -330,6 +331,7 @@ def test_each_candidate_on_a_waypoint_path_is_its_own_scalar_path(tau_s: float, 
     assert states[0][0][:5] == (0.0, 0.0, 0.0, 0.0 if tau_s > 0.0 else 1.0, 0.0)  # the start ramp at t = 0
 
 
+@pytest.mark.usefixtures("each_distance_search")
 def test_a_waypoint_path_keeping_some_candidates_runs_them_on_as_before() -> None:
     scalars = [WaypointPath(ELL, 1.0, 0.5, 0.8) for _ in range(3)]
     batched = batch_reference(WaypointPath(ELL, 1.0, 0.5, 0.8), 3, 0.1, 80)
@@ -525,6 +527,26 @@ def test_the_closest_point_on_a_corner_at_the_origin_is_the_scalar_one() -> None
         assert (got.x_m[i], got.y_m[i]) == pytest.approx((want.pose.x_m, want.pose.y_m), **EXACT), i
 
 
+@pytest.mark.parametrize("dt", [0.0, 0.1])
+def test_commands_at_rest_and_a_zero_step_are_limited_as_the_scalar_limiter_does(dt: float) -> None:
+    # 0 / 0 and inf / inf where a limit is compared with nothing to limit (at rest, no step, no
+    # bound): the scalar's comparison is false there, and so nothing acts; over no time (dt = 0)
+    # a command that moves cannot move at all.
+    cases = [(0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 10.0, 2.0, 5.0), (0.0, 0.0, 0.0, 0.0, INF, INF, INF, INF, INF),
+             (0.5, -1.0, 0.0, 0.0, 1.0, 2.0, 10.0, 2.0, 5.0), (0.5, -1.0, 0.5, -1.0, 1.0, 2.0, 10.0, 2.0, 5.0),
+             (0.5, 1.0, 0.2, 0.0, INF, INF, INF, INF, 5.0), (0.0, 1.0, 0.0, 1.0, 1.0, 2.0, INF, 2.0, INF)]
+    columns = [arr([case[i] for case in cases]) for i in range(9)]
+    limits = BatchLimits(*columns[4:], wheel_radius_m=0.1, track_width_m=0.5)
+    v, w = batch.apply_limits(columns[0], columns[1], columns[2], columns[3], dt, limits)
+    for i, case in enumerate(cases):
+        scalar_limits = RoverLimits(*case[4:], wheel_radius_m=0.1, track_width_m=0.5)
+        want = apply_limits(case[0], case[1], Twist2D(case[2], case[3]), dt, scalar_limits).twist
+        assert (v[i], w[i]) == (want.v_mps, want.w_radps), f"case {i}"
+    if dt == 0.0:  # the ones that would move stay where they were
+        assert (v[2], w[2]) == (0.0, 0.0)
+        assert (v[4], w[4]) == (0.2, 0.0)
+
+
 def test_each_candidate_keeps_to_the_turning_radius_as_the_scalar_limiter_does() -> None:
     # A car's steering: |w| <= |v| / radius, then the other limits. 0.5 m/s at 2 rad/s with a
     # 0.5 m radius: w down to 1 rad/s, signs kept; at rest it cannot turn at all.
@@ -612,6 +634,7 @@ def test_a_planned_path_without_speed_smoothing_takes_its_target_at_once() -> No
                 robot_walks(60))
 
 
+@pytest.mark.usefixtures("each_distance_search")
 def test_the_distance_window_defaults_to_the_scalar_trackers_3_m() -> None:
     # A path that comes back 3.5 m of arc after a short first segment: the rover's closest point
     # jumps to the way back, then it is 1 cm off the first segment, which a 3 m window leaves out.
@@ -654,6 +677,7 @@ def test_planned_paths_of_one_batch_must_share_the_rovers_dynamics() -> None:
                           PlannedWaypointPath(SLANTED, 1.0, 0.5, slower)], 2, which=np.array([0, 1]))
 
 
+@pytest.mark.usefixtures("each_distance_search")
 def test_candidates_measured_against_different_paths_each_get_their_trackers_distance() -> None:
     first = Polyline([(0.0, 0.0), (6.0, 0.0), (6.0, 1.0), (0.0, 1.0)])
     second = Polyline(SLANTED)
@@ -694,6 +718,7 @@ def test_a_reference_without_a_batch_form_is_refused_by_name() -> None:
 # --- the distance to the path ---------------------------------------------------------------------------
 
 
+@pytest.mark.usefixtures("each_distance_search")
 def test_each_candidates_distance_to_the_path_is_the_scalar_trackers() -> None:
     # A path that comes back past its start: the window keeps each rover on its own part.
     path = Polyline([(0.0, 0.0), (6.0, 0.0), (6.0, 1.0), (0.0, 1.0), (0.0, 0.6), (3.0, 0.6)])
@@ -712,6 +737,7 @@ def test_each_candidates_distance_to_the_path_is_the_scalar_trackers() -> None:
     assert got[1] == pytest.approx(math.hypot(0.95, 0.17), **EXACT)
 
 
+@pytest.mark.usefixtures("each_distance_search")
 def test_the_distance_of_the_candidates_kept_follows_their_own_closest_points() -> None:
     path = Polyline([(0.0, 0.0), (4.0, 0.0), (4.0, 1.0), (0.0, 1.0)])
     distance = BatchPathDistance(path, 3, window_m=1.0)
@@ -726,3 +752,34 @@ def test_the_distance_of_the_candidates_kept_follows_their_own_closest_points() 
         got = distance.distance(arr([p[0] for p in points]), arr([p[1] for p in points]))
         for i, (tracker, p) in enumerate(zip([trackers[2], trackers[1]], points, strict=True)):
             assert got[i] == pytest.approx(abs(tracker.project(*p).distance_m), **EXACT)
+
+
+@pytest.mark.usefixtures("each_distance_search")
+def test_rows_on_a_short_path_and_on_a_long_one_are_each_measured_as_their_tracker_does() -> None:
+    # The rows of the short path (4 segments) have few segments in their windows; those of the
+    # figure-eight (64) many: searched one segment at a time where it can be, the first run is
+    # measured segment by segment, the second by the anchored search, in the same call.
+    from service.tune import figure_eight_points
+
+    short = Polyline([(0.0, 0.0), (4.0, 0.0), (4.0, 1.0), (0.0, 1.0), (0.0, 0.5)])
+    eight = Polyline(figure_eight_points())
+    which = np.array([0, 0, 1, 1, 1])
+    distance = BatchPathDistance([short, eight], 5, which=which)
+    trackers = [PathTracker([short, eight][w]) for w in which]
+    for k in range(60):
+        walks = [(0.1 * k, 0.2), (4.2 - 0.1 * k, 0.8 + 0.004 * k), eight.point_at(0.05 * k)[:2],
+                 (eight.point_at(0.2 * k)[0] + 0.1, eight.point_at(0.2 * k)[1]), (0.01 * k, -0.02 * k)]
+        got = distance.distance(arr([w[0] for w in walks]), arr([w[1] for w in walks]))
+        for i, tracker in enumerate(trackers):
+            projection = tracker.project(*walks[i])
+            assert got[i] == pytest.approx(abs(projection.distance_m), **EXACT), (k, i)
+            assert distance.s_m[i] == pytest.approx(projection.s_m, **EXACT), (k, i)
+
+
+def test_the_chord_factor_is_the_scalar_arcs_sin_h_over_h_to_rounding_on_and_off_its_series() -> None:
+    # sin(h) / h by its series up to |h| = 0.1, by the sine beyond: within a rounding of 1 of the
+    # scalar's either way; 1 at 0 and below the scalar's own 1e-6 switch to 1 - h^2 / 6.
+    h = np.concatenate([np.linspace(-0.1, 0.1, 2001), [0.0, 1e-7, -3e-7, 0.1000001, 0.25, -0.5, 1.0, 2.5, -3.0]])
+    got = batch._sinc(h)
+    want = [1.0 - x * x / 6.0 if abs(x) < 1e-6 else math.sin(x) / x for x in h.tolist()]
+    np.testing.assert_allclose(got, want, rtol=2.3e-16, atol=0.0)

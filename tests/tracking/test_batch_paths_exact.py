@@ -19,7 +19,7 @@ from collections.abc import Sequence
 import numpy as np
 import pytest
 
-from service.tracking.batch import BatchPathDistance, BatchPlannedPath, BatchWaypointPath
+from service.tracking.batch import _BLOCK, BatchPathDistance, BatchPlannedPath, BatchWaypointPath
 from service.tracking.geometry import PathTracker, Polyline
 from service.tracking.paths import PlannedWaypointPath, WaypointPath
 from service.tracking.speed_profile import CornerPiece, ProfileLimits, planned_speed_mps
@@ -46,6 +46,7 @@ ABOUT_ORIGIN = [(-3.0, -0.2), (0.3, -0.2), (0.3, 3.0), (6.0, 6.0)]
 #: A hairpin: a turn of 159 degrees on a small curve, whose two ends are near each other; about its
 #: curve's centre the closest sample can lie blocks away from the nearest block centre.
 HAIRPIN = [(-4.0, -0.75), (0.0, -0.75), (-4.0, 0.75)]
+ZIGZAG_CORNERS = [(0.0, 0.0), (4.0, 0.0), (4.0, 4.0), (8.0, 4.0)]
 #: A single straight piece: its speed table is one piece wide.
 STRAIGHT = [(0.0, 0.0), (2.35, 0.0)]
 #: Shorter than two of the speed table's 0.1 m intervals.
@@ -266,6 +267,23 @@ def test_the_pruned_search_finds_the_first_closest_sample_anywhere_about_a_corne
             assert got[k] * piece.ds_m == pytest.approx(piece.closest_along_m(float(px[k]), float(py[k])), **EXACT)
 
 
+
+def test_every_search_window_of_a_corner_holds_its_own_samples_then_copies_of_its_last() -> None:
+    # A window of three blocks from any of the corner's samples on: the samples from there, and
+    # past the corner's end its last sample again (never the next corner's, nor the first's).
+    reference = planned(ZIGZAG_CORNERS, limits_of(0.5, 0.1, tolerance_m=0.3))
+    batched = BatchPlannedPath(reference, 1)
+    corners = [(i, p) for i, p in enumerate(reference.pieces) if isinstance(p, CornerPiece)]
+    assert len(corners) >= 2
+    for index, piece in corners:
+        xs, ys = np.array(piece.xs), np.array(piece.ys)
+        for j in range(xs.size):
+            row = batched._padded_offset[index] + j
+            want = np.minimum(np.arange(j, j + 3 * _BLOCK), xs.size - 1)
+            assert batched._window_x[row].tolist() == xs[want].tolist()
+            assert batched._window_y[row].tolist() == ys[want].tolist()
+
+
 def test_about_the_hairpins_centre_the_closest_sample_is_blocks_from_the_nearest_block_centre() -> None:
     # (What the hairpin above is for.) Blocks of 16 samples, their centres the samples' mean.
     reference = planned(HAIRPIN, limits_of(0.5, 0.1, tolerance_m=0.3))
@@ -392,6 +410,7 @@ def _lead_one_rover_leave_the_other(scalars: list[WaypointPath], batched: BatchW
         rover = (float(got.x_m[0]), float(got.y_m[0]))  # on its desired point
 
 
+@pytest.mark.usefixtures("each_distance_search")
 def test_a_rover_searches_only_its_own_segments_when_another_searches_more() -> None:
     # Rover 0 keeps up with its desired point, rover 1 waits at the start: rover 0 searches its one
     # segment while rover 1 searches three. Then rover 0 stands 10 cm beside the last segment,
@@ -423,6 +442,7 @@ def test_a_rover_on_the_planned_path_searches_only_its_own_pieces_when_another_s
 # --- the distance to the path: a point that jumps ------------------------------------------------------------
 
 
+@pytest.mark.usefixtures("each_distance_search")
 def test_a_point_that_jumps_across_the_origin_is_measured_against_every_segment_again() -> None:
     # A square about the origin, every segment within the window: after the first search a row
     # measures only its anchor and the anchor's neighbours while it cannot have left them. Each
@@ -456,6 +476,7 @@ def measure_both(path: Polyline, window_m: float, walks: Sequence[Sequence[tuple
     return distance
 
 
+@pytest.mark.usefixtures("each_distance_search")
 def test_a_segment_that_comes_into_the_window_is_measured_as_soon_as_it_does() -> None:
     # The path comes back to 5 cm above its own third segment; the 2.4 m window about the rover's
     # last closest point leaves that return out until the rover has moved 20 cm on (forward) or
@@ -469,6 +490,17 @@ def test_a_segment_that_comes_into_the_window_is_measured_as_soon_as_it_does() -
         assert distance.distance(arr([1.7]), arr([0.1]))[0] == pytest.approx(0.065 / math.hypot(1.3, 0.95), **EXACT)
 
 
+@pytest.mark.usefixtures("each_distance_search")
+def test_a_rover_with_fewer_segments_in_its_window_than_another_measures_only_its_own() -> None:
+    # The path of the test above, a 2 m window. Rover 0 at arc length 1.5 has segments 0..3 in its
+    # window; rover 1 at 2.5 has all five. Rover 0 then moves under the way back (4 cm below it,
+    # 10 cm above the first leg): still out of its window, the way back is not its closest point.
+    path = Polyline([(0.0, 0.0), (1.0, 0.0), (2.0, 0.0), (3.0, 0.0), (3.0, 1.0), (1.7, 0.05)])
+    distance = measure_both(path, 2.0, [[(1.5, 0.1), (1.7, 0.1)], [(2.5, -0.1), (2.5, -0.1)]])
+    assert distance.s_m[0] == pytest.approx(1.7, **EXACT)
+
+
+@pytest.mark.usefixtures("each_distance_search")
 def test_a_point_equally_far_from_the_anchors_two_neighbours_takes_the_first() -> None:
     # A U: anchored on its bottom, the rover moves up between the legs, 1 m from each: the first
     # (the left leg, arc length 0.5) is its closest point, as in the scalar tracker.
@@ -477,6 +509,7 @@ def test_a_point_equally_far_from_the_anchors_two_neighbours_takes_the_first() -
     assert distance.s_m[0] == pytest.approx(0.5, **EXACT)
 
 
+@pytest.mark.usefixtures("each_distance_search")
 def test_a_point_that_moved_just_past_half_the_margin_is_searched_in_full() -> None:
     # Anchored on the bottom (0.2 m away), with the top 0.8 m away: a margin of 0.6 m. The rover
     # moves straight up by 0.3 m and 0.2 picometres: the top is then 0.4 pm nearer than the
