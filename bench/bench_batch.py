@@ -197,7 +197,11 @@ def main() -> None:
                 best_n, best_rate = n, rate
             print(f"{n:>8} {rate / 1e6:>15.4f} {rate / scalar_steps_per_s:>10.2f} {cpu_rate / 1e6:>12.4f}")
         verdict = "met" if best_rate >= 10e6 else f"missed by {10e6 / best_rate:.1f}x"
-        print(f"best: {best_rate / 1e6:.2f} M candidate-steps/s at N = {best_n}; target >= 10 M: {verdict}")
+        bare_steps_per_s = scalar_steps_per_s * over_bare
+        over_bare_verdict = "met" if best_rate >= 20 * bare_steps_per_s else "missed"
+        print(f"best: {best_rate / 1e6:.2f} M candidate-steps/s at N = {best_n}; target >= 10 M: {verdict}; "
+              f"{best_rate / bare_steps_per_s:.1f}x the bare-float scalar loop of this run "
+              f"({bare_steps_per_s / 1e6:.2f} M steps/s), target >= 20x: {over_bare_verdict}")
         print()
 
     if args.tune:
