@@ -3,6 +3,7 @@ wide first, so that it passes as near the two legs as its curvature lets it."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -15,6 +16,7 @@ from service.tracking.speed_profile import (
     CornerPiece,
     ProfileLimits,
     corner_cross_track_m,
+    corner_fit_of,
     corner_speed_mps,
     counter_steer_knots,
     counter_steer_rad,
@@ -237,4 +239,64 @@ def test_every_corner_of_a_zigzag_is_cut_about_half_as_much_as_by_its_plain_curv
     # The 130- and 135-degree corners on 6 m legs need more than half of them: they take what
     # their neighbours leave.
     assert max(ratios) < 0.55, ratios
+    _assert_continuous(path)
+
+
+def _corner_starts_m(points: list[tuple[float, float]], path: PlannedWaypointPath) -> list[tuple[float, float]]:
+    """Each corner piece's start and end distance from its own vertex (how much of each leg it takes)."""
+    corners = [p for p in path.pieces if isinstance(p, CornerPiece)]
+    assert len(corners) == len(points) - 2
+    taken = []
+    for vertex, corner in zip(points[1:-1], corners, strict=True):
+        (x0, y0, _), (x1, y1, _) = corner.pose_at(0.0), corner.pose_at(corner.length_m)
+        taken.append((math.hypot(x0 - vertex[0], y0 - vertex[1]), math.hypot(x1 - vertex[0], y1 - vertex[1])))
+    return taken
+
+
+def test_wide_corners_share_short_legs_without_overlapping_and_use_whole_end_legs() -> None:
+    # A 2.5 m first leg, a 90-degree corner, a 5.5 m leg, a 135-degree corner the other way, a 7 m
+    # leg, a 90-degree corner, a 2.5 m last leg. Swung wide, the right angles want about 2.2 m of
+    # each leg, the 135-degree corner about 3.5 m: more than the 5.5 m leg leaves it.
+    third = (2.5 + 7.0 * math.cos(-math.pi / 4), 5.5 + 7.0 * math.sin(-math.pi / 4))
+    points = [(0.0, 0.0), (2.5, 0.0), (2.5, 5.5), third,
+              (third[0] + 2.5 * math.cos(math.pi / 4), third[1] + 2.5 * math.sin(math.pi / 4))]
+    path = PlannedWaypointPath(points, 1.0, 0.5, CAR_PROFILE)
+    taken = _corner_starts_m(points, path)
+    legs = [math.dist(a, b) for a, b in itertools.pairwise(points)]
+    # The end legs belong wholly to their corner; an inner leg is shared, never overlapped.
+    assert taken[0][0] <= legs[0] + 1e-6 and taken[-1][1] <= legs[-1] + 1e-6
+    for leg, (out_of_previous, into_next) in enumerate(itertools.pairwise(taken), start=1):
+        assert out_of_previous[1] + into_next[0] <= legs[leg] + 1e-6, (leg, taken)
+    _assert_continuous(path)
+    # The two right angles swing as wide as alone, though their end legs are short.
+    follower = PathTracker(Polyline(points))
+    corners = [p for p in path.pieces if isinstance(p, CornerPiece)]
+    cuts = [max(abs(follower.project(x, y).distance_m) for x, y in zip(c.xs, c.ys, strict=True)) for c in corners]
+    alone = counter_steered_curve(math.pi / 2, KAPPA, TRANSITION_M,
+                                  counter_steer_rad(math.pi / 2, KAPPA, 100.0, CAR_PROFILE), math.inf)
+    _, cut_alone = corner_cross_track_m(math.pi / 2, alone[0], alone[1])
+    assert cuts[0] == pytest.approx(cut_alone, abs=2e-3) and cuts[2] == pytest.approx(cut_alone, abs=2e-3)
+    # The 135-degree corner takes all the 5.5 m leg leaves it (to 0.2 %), and cuts less than its plain curve.
+    assert taken[0][1] + taken[1][0] >= 0.998 * legs[1]
+    plain = integrate_corner(-3 * math.pi / 4, KAPPA, TRANSITION_M, 400)
+    _, plain_cut = corner_cross_track_m(-3 * math.pi / 4, np.array(plain[0]), np.array(plain[1]))
+    assert cuts[1] < 0.8 * plain_cut
+
+
+def test_a_wide_corner_leaves_the_next_corner_the_start_of_its_plain_curve() -> None:
+    # A gentle corner, then two 135-degree corners on a 6.4 m leg, the path's last two. Each wants
+    # about 3.5 m of the shared leg swung wide; the first takes what the second's plain curve
+    # (about 3 m) leaves it, the second then what the first left.
+    shared_m = 6.4
+    a = (10.0 + 10.0 * math.cos(math.pi / 6), 10.0 * math.sin(math.pi / 6))
+    heading = math.pi / 6 + 3 * math.pi / 4
+    b = (a[0] + shared_m * math.cos(heading), a[1] + shared_m * math.sin(heading))
+    heading -= 3 * math.pi / 4
+    points = [(0.0, 0.0), (10.0, 0.0), a, b, (b[0] + 10.0 * math.cos(heading), b[1] + 10.0 * math.sin(heading))]
+    path = PlannedWaypointPath(points, 1.0, 0.5, CAR_PROFILE)
+    taken = _corner_starts_m(points, path)
+    second_plain_start_m, _ = corner_fit_of(-3 * math.pi / 4, KAPPA, TRANSITION_M, 400)
+    left_m = shared_m - second_plain_start_m
+    assert 0.998 * left_m <= taken[1][1] <= left_m + 1e-3
+    assert shared_m - 0.02 <= taken[1][1] + taken[2][0] <= shared_m + 1e-6
     _assert_continuous(path)
