@@ -256,7 +256,10 @@ class ControlLoop:
                  first.source or self.pose_source.name)
         # READY only now: the devices answered and the pose source gave a pose.
         self.notifier.ready(f"devices answered: {self.actuator.describe()}; pose from {self.pose_source.name}")
-        reference = await self._await_ticking(self.reference_factory(first.pose), startup_deadline, "the path")
+        try:
+            reference = await self._await_ticking(self.reference_factory(first.pose), startup_deadline, "the path")
+        except ValueError as exc:  # the path's own checks: a mission from the autopilot meets them only now
+            raise StartupError(f"the path cannot be tracked: {exc}") from None
         while True:
             ended = await self._arm_and_track(reference)
             if ended is None:  # a takeover ended and we resume, on a pose that is trusted again
@@ -266,7 +269,11 @@ class ControlLoop:
                 if self.stop_requested or sample is None:
                     return self._finish(EXIT_OK, self.stop_requested or "stopped")
                 assert isinstance(reference, WaypointPath)
-                reference = reference.remaining_from(sample.pose)
+                try:
+                    reference = reference.remaining_from(sample.pose)
+                except ValueError as exc:  # e.g. a car too near its next corner to make the turn
+                    log.error("cannot resume after the takeover: %s", exc)
+                    return self._finish(EXIT_FAILSAFE, f"cannot resume after the takeover: {exc}")
                 continue
             return
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import re
 import socket
 from typing import Any
 
@@ -196,3 +197,38 @@ def test_after_a_takeover_it_resumes_the_rest_of_the_path_only_when_configured()
     assert summary.ended_by.startswith("path finished"), summary
     x, y = MISSION_LOCAL[-1]
     assert math.hypot(vehicle.plant.pose.x_m - x, vehicle.plant.pose.y_m - y) < 0.2
+
+
+CAR_ROVER = {"min_turn_radius_m": 0.9, "limits": {"max_speed_mps": 1.0, "max_turn_rate_radps": 1.5,
+                                                  "max_wheel_speed_mps": 1.2, "max_accel_mps2": 0.8,
+                                                  "max_ang_accel_radps2": 2.0}}
+
+
+def test_a_mission_the_rover_cannot_turn_is_refused_at_start_naming_the_leg() -> None:
+    """A mission comes from the autopilot, so its path is checked only once downloaded: two 135-degree
+    turns 3 m apart are more than a car with a 0.9 m turning radius can make. The run ends at
+    start-up naming the leg, before arming or a single velocity target."""
+    port = free_tcp_port()
+    a = math.radians(135.0)
+    corner = (8.0 + 3.0 * math.cos(a), 3.0 * math.sin(a))
+    mission_local = [(8.0, 0.0), corner, (corner[0] + 8.0, corner[1])]
+
+    async def scenario() -> tuple[RunSummary, SimulatedRover]:
+        import dataclasses
+
+        lat_e7, lon_e7 = VehicleSimOptions().origin_e7
+        mission = tuple(MissionWaypoint(*offset_location_e7(lat_e7, lon_e7, x, y)) for x, y in mission_local)
+        vehicle = SimulatedRover(dataclasses.replace(vehicle_options(port), mission=mission))
+        async with vehicle:
+            summary = await run_daemon(daemon_config(port, rover=CAR_ROVER), CONFIG_DIR, "test",
+                                       "test config")
+        return summary, vehicle
+
+    summary, vehicle = asyncio.run(asyncio.wait_for(scenario(), 120.0))
+    assert summary.exit_code == 3, summary
+    # The waypoints went through the autopilot's degrees-e7: the leg comes back within a centimetre.
+    assert re.match(r"the path cannot be tracked: the leg from \(8\.00, 0\.00\) to \(5\.88, 2\.12\) m is "
+                    r"3\.0[01] m long", summary.ended_by), summary.ended_by
+    assert "lengthen the leg by" in summary.ended_by
+    assert vehicle.received.get("SET_POSITION_TARGET_LOCAL_NED", 0) == 0
+    assert not vehicle.armed

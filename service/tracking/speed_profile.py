@@ -449,6 +449,8 @@ def smoothed_pieces(polyline: Polyline, limits: ProfileLimits) -> list[PathPiece
         wide = wide_corner_piece(turns[index], corner[0], room, limits)
         if wide is not None:
             corners[index], tangents[index] = wide, wide[1]
+    for leg in range(1, n_legs - 1):
+        refuse_overlapping_corners(polyline, turns, tangents, leg, limits)
     pieces: list[PathPiece] = []
     s = 0.0
     for leg in range(n_legs):
@@ -473,6 +475,25 @@ def smoothed_pieces(polyline: Polyline, limits: ProfileLimits) -> list[PathPiece
                                       math.copysign(kappa, turns[leg])))
             s += length_c
     return pieces
+
+
+def refuse_overlapping_corners(polyline: Polyline, turns: Sequence[float], tangents: Sequence[float], leg: int,
+                               limits: ProfileLimits) -> None:
+    """Raise ValueError where the curves of the two corners at the ends of inner leg ``leg`` need more
+    of it than it has. Only a rover with a turning radius gets here (a corner's curve otherwise
+    shrinks into its half of the leg): at its tightest turn the second curve would begin behind
+    the end of the first, and the planned posture would jump back along the leg by the overlap."""
+    need_m, length_m = tangents[leg - 1] + tangents[leg], polyline.lengths_m[leg]
+    if need_m <= length_m + 1e-6:
+        return
+    (ax, ay), (bx, by) = polyline.points[leg], polyline.points[leg + 1]
+    tightest = (f"this rover's tightest planned turn (radius {1.0 / limits.max_curvature_radpm:.2f} m, from "
+                "rover.min_turn_radius_m)" if math.isfinite(limits.max_curvature_radpm) else "the sharpest curve "
+                "this rover's limits allow")
+    raise ValueError(
+        f"the leg from ({ax:.2f}, {ay:.2f}) to ({bx:.2f}, {by:.2f}) m is {length_m:.2f} m long, but the turns at its "
+        f"ends ({math.degrees(turns[leg - 1]):+.0f} and {math.degrees(turns[leg]):+.0f} deg) need {need_m:.2f} m of "
+        f"it at {tightest}: lengthen the leg by {need_m - length_m:.2f} m or soften a turn")
 
 
 # --- 2. the desired speed -----------------------------------------------------------------------

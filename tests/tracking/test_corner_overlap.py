@@ -1,0 +1,131 @@
+"""Two corners a rover cannot both make on the leg between them are refused, naming the leg.
+
+A rover with a turning radius (a car) cannot shrink a corner's curve into its half of a shared
+leg; where the two curves need more of the leg than it has, the second would begin behind the end
+of the first, and the planned posture would jump back along the leg. Every plan is either
+continuous or refused with the leg named."""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.config import ConfigError, DaemonConfig, parse_model
+from service.tracking.limits import RoverLimits
+from service.tracking.paths import PlannedWaypointPath
+from service.tracking.speed_profile import ProfileLimits
+
+CAR = RoverLimits(max_speed_mps=1.0, max_turn_rate_radps=1.5, max_wheel_speed_radps=15.0, max_accel_mps2=1.0,
+                  max_ang_accel_radps2=3.0, wheel_radius_m=0.1, track_width_m=0.5, min_turn_radius_m=0.9)
+SKID = RoverLimits(max_speed_mps=1.0, max_turn_rate_radps=1.5, max_wheel_speed_radps=15.0, max_accel_mps2=1.0,
+                   max_ang_accel_radps2=3.0, wheel_radius_m=0.1, track_width_m=0.5)
+
+
+def profile(rover: RoverLimits, tolerance_m: float = 0.1) -> ProfileLimits:
+    return ProfileLimits.from_rover(rover, 1.0, actuator_lag_s=0.1, corner_tolerance_m=tolerance_m)
+
+
+def zigzag(leg_m: float, turn_deg: float = 135.0) -> list[tuple[float, float]]:
+    """8 m, a turn of ``turn_deg``, ``leg_m``, the same turn back, 8 m."""
+    a = math.radians(turn_deg)
+    bx, by = 8.0 + leg_m * math.cos(a), leg_m * math.sin(a)
+    return [(0.0, 0.0), (8.0, 0.0), (bx, by), (bx + 8.0, by)]
+
+
+def largest_jump_m(path: PlannedWaypointPath) -> float:
+    """The largest distance between a piece's end and the next piece's start (0 where continuous)."""
+    jumps = [0.0]
+    for before, after in zip(path.pieces, path.pieces[1:], strict=False):
+        end = before.pose_at(before.s_end_m - before.s_start_m)
+        jumps.append(math.dist(end[:2], after.pose_at(0.0)[:2]))
+    return max(jumps)
+
+
+def needed_m(message: str) -> float:
+    found = re.search(r"need ([0-9.]+) m of it", message)
+    assert found, message
+    return float(found.group(1))
+
+
+def test_a_leg_too_short_for_two_limit_corners_is_refused_naming_it() -> None:
+    with pytest.raises(ValueError) as info:
+        PlannedWaypointPath(zigzag(5.0), 1.0, 0.5, profile(CAR))
+    message = str(info.value)
+    assert "the leg from (8.00, 0.00) to (4.46, 3.54) m is 5.00 m long" in message
+    assert "(+135 and -135 deg)" in message
+    assert "radius 1.12 m, from rover.min_turn_radius_m" in message  # 0.9 m over the planning margin 0.8
+    need = needed_m(message)
+    assert f"lengthen the leg by {need - 5.0:.2f} m" in message
+    assert 5.0 < need < 8.0
+
+
+def test_the_length_named_is_the_threshold() -> None:
+    with pytest.raises(ValueError) as info:
+        PlannedWaypointPath(zigzag(5.0), 1.0, 0.5, profile(CAR))
+    need = needed_m(str(info.value))
+    with pytest.raises(ValueError, match=r"lengthen the leg by 0\.0[0-9] m"):
+        PlannedWaypointPath(zigzag(need - 0.05), 1.0, 0.5, profile(CAR))
+    fits = PlannedWaypointPath(zigzag(need + 0.02), 1.0, 0.5, profile(CAR))
+    assert largest_jump_m(fits) < 1e-3  # the curves are sampled every few mm: their ends land well within 1 mm
+
+
+def test_before_the_refusal_the_plan_jumped_back_by_the_overlap() -> None:
+    """What the refusal prevents: the same corners joined as planned, without the check, leave a
+    gap equal to the overlap the message names."""
+    from service.tracking import speed_profile
+
+    with pytest.raises(ValueError) as info:
+        PlannedWaypointPath(zigzag(5.0), 1.0, 0.5, profile(CAR))
+    overlap_m = needed_m(str(info.value)) - 5.0
+    original = speed_profile.refuse_overlapping_corners
+    try:
+        speed_profile.refuse_overlapping_corners = lambda *args: None  # type: ignore[assignment]
+        unchecked = PlannedWaypointPath(zigzag(5.0), 1.0, 0.5, profile(CAR))
+    finally:
+        speed_profile.refuse_overlapping_corners = original
+    assert largest_jump_m(unchecked) == pytest.approx(overlap_m, abs=0.006)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_every_random_plan_is_continuous_or_refused(seed: int) -> None:
+    """Random polylines (turns up to 170 degrees, legs 0.5-8 m) on a car and on a skid-steer
+    rover: a plan is continuous, or (the car only) refused naming a leg."""
+    rng = np.random.default_rng(seed)
+    refused = planned = 0
+    for _ in range(6):
+        heading, x, y, points = 0.0, 0.0, 0.0, [(0.0, 0.0)]
+        for _ in range(4):
+            leg = float(rng.uniform(0.5, 8.0))
+            x, y = x + leg * math.cos(heading), y + leg * math.sin(heading)
+            points.append((x, y))
+            heading += math.radians(float(rng.uniform(-170.0, 170.0)))
+        for rover in (CAR, SKID):
+            try:
+                path = PlannedWaypointPath(points, 1.0, 0.5, profile(rover, float(rng.choice([0.05, 0.1, 0.2]))))
+            except ValueError as exc:
+                assert rover is CAR, exc
+                assert "lengthen the leg by" in str(exc)
+                refused += 1
+                continue
+            planned += 1
+            assert largest_jump_m(path) < 1e-3, points
+    assert planned > 0
+
+
+def test_the_daemon_refuses_such_a_path_before_any_device_is_touched(tmp_path: Path) -> None:
+    from service.wiring import preflight
+    from tests.daemon_harness import merge, straight_config
+
+    data = merge(straight_config(), {
+        "rover": {"min_turn_radius_m": 0.9, "limits": {"max_speed_mps": 1.0, "max_turn_rate_radps": 1.5,
+                                                       "max_wheel_speed_mps": 1.2, "max_accel_mps2": 0.8,
+                                                       "max_ang_accel_radps2": 2.0}},
+        "control": {"path": {"kind": "waypoints", "points": [list(p) for p in zigzag(3.0)], "profile": "planned"}},
+    })
+    config = parse_model(DaemonConfig, data, "car.yaml")
+    with pytest.raises(ConfigError, match=r"^car\.yaml: control\.path: the leg from .* lengthen the leg by"):
+        preflight(config, tmp_path, "car.yaml")
