@@ -312,22 +312,15 @@ class MavlinkLink(Link):
 
     def send(self, msg: MavMessage) -> bool:
         """Encode and queue ``msg``; never blocks. False (and counted) when it was dropped."""
-        if self._transport is None or self._is_closed:
-            self._counters.add("tx_dropped")
+        if not self._may_send():
             return False
-        if self._signer is not None:
-            self._signer.before_send()
+        seq = self._mav.seq
         try:
             data = msg.pack(self._mav)
         except Exception as exc:  # struct.error for a field out of range, TypeError for a wrong type
-            self._counters.add("tx_encode_errors")
-            log.warning("MAVLink: cannot encode %s: %s", msg.get_type(), exc)
+            return self._encode_failed(msg.get_type(), exc)
+        if not self._write_frame(seq, data):
             return False
-        self._mav.seq = (self._mav.seq + 1) % 256
-        if not self._transport.write(data):
-            self._counters.add("tx_dropped")
-            return False
-        self._counters.add("tx_messages")
         if self._tap is not None:
             self._emit_tap(TOPIC_TX, msg, time.monotonic(), self.source_system, self.source_component)
         return True
@@ -336,26 +329,42 @@ class MavlinkLink(Link):
         """:meth:`send` of a message given as its field values (``packer``'s message type, the values
         in pymavlink's field order): the same frame, counters and tap record, without a pymavlink
         message object in between (see :mod:`drivers.mavlink.packing`). Never blocks."""
+        if not self._may_send():
+            return False
+        seq = self._mav.seq
+        try:
+            data = packer.pack(self._mav, values)
+        except Exception as exc:  # struct.error, OverflowError: a value its field cannot hold
+            return self._encode_failed(packer.msg_type, exc)
+        if not self._write_frame(seq, data):
+            return False
+        if self._tap is not None:
+            self._tap_record(TOPIC_TX, time.monotonic(), packer.msg_type, packer.msg_id, self.source_system,
+                             self.source_component, seq, lambda: scalar_tap_fields(packer.field_names, values))
+        return True
+
+    def _may_send(self) -> bool:
+        """The link is open (else the frame is counted dropped); signing has its timestamp ready."""
         if self._transport is None or self._is_closed:
             self._counters.add("tx_dropped")
             return False
         if self._signer is not None:
             self._signer.before_send()
-        seq = self._mav.seq
-        try:
-            data = packer.pack(self._mav, values)
-        except Exception as exc:  # struct.error, OverflowError: a value its field cannot hold
-            self._counters.add("tx_encode_errors")
-            log.warning("MAVLink: cannot encode %s: %s", packer.msg_type, exc)
-            return False
+        return True
+
+    def _encode_failed(self, msg_type: str, exc: Exception) -> bool:
+        self._counters.add("tx_encode_errors")
+        log.warning("MAVLink: cannot encode %s: %s", msg_type, exc)
+        return False
+
+    def _write_frame(self, seq: int, data: bytes) -> bool:
+        """Queue a frame packed with sequence number ``seq``, and count it: sent, or dropped."""
+        assert self._transport is not None
         self._mav.seq = (seq + 1) % 256
         if not self._transport.write(data):
             self._counters.add("tx_dropped")
             return False
         self._counters.add("tx_messages")
-        if self._tap is not None:
-            self._tap_record(TOPIC_TX, time.monotonic(), packer.msg_type, packer.msg_id, self.source_system,
-                             self.source_component, seq, packer.field_names, values)
         return True
 
     async def command_long(
@@ -569,40 +578,16 @@ class MavlinkLink(Link):
                  self.target_component or "any")
 
     def _emit_tap(self, topic: str, msg: MavMessage, t: float, sysid: int, compid: int) -> None:
-        assert self._tap is not None
-        try:
-            record = {
-                "t_monotonic_s": t,
-                "msg_type": msg.get_type(),
-                "msg_id": msg.get_msgId(),
-                "sysid": sysid,
-                "compid": compid,
-                "seq": msg.get_seq(),
-                "fields": tap_fields(msg),
-            }
-            self._tap(topic, record)
-        except Exception:
-            self._counters.add("tap_errors")
-            log.debug("MAVLink tap failed", exc_info=True)
+        self._tap_record(topic, t, msg.get_type(), msg.get_msgId(), sysid, compid, msg.get_seq(),
+                         lambda: tap_fields(msg))
 
     def _tap_record(self, topic: str, t: float, msg_type: str, msg_id: int, sysid: int, compid: int, seq: int,
-                    names: Sequence[str], values: Sequence[Any]) -> None:
-        """:meth:`_emit_tap`'s record of a message given as its field names and values (all scalar
-        numbers: :class:`FramePacker`'s messages), the same fields as :func:`tap_fields` gives."""
+                    fields: Callable[[], dict[str, Any]]) -> None:
+        """The raw tap's record of a message; a failure to make or take it is counted, never raised."""
         assert self._tap is not None
         try:
-            isfinite = math.isfinite
-            fields: dict[str, Any] = {}
-            for name, value in zip(names, values, strict=True):
-                kind = type(value)
-                if kind is float:
-                    fields[name] = value if isfinite(value) else None
-                elif kind is int:
-                    fields[name] = value
-                else:  # as tap_fields makes any other value
-                    fields[name] = _json_safe(value)
             self._tap(topic, {"t_monotonic_s": t, "msg_type": msg_type, "msg_id": msg_id, "sysid": sysid,
-                              "compid": compid, "seq": seq, "fields": fields})
+                              "compid": compid, "seq": seq, "fields": fields()})
         except Exception:
             self._counters.add("tap_errors")
             log.debug("MAVLink tap failed", exc_info=True)
@@ -617,19 +602,29 @@ def tap_fields(msg: MavMessage) -> dict[str, Any]:
     JSON-safe (:func:`_json_safe`), the signing key of a SETUP_SIGNING never recorded. The same dict,
     built without ``to_dict``'s call per field for the numbers that make up nearly every field: a
     few hundred messages a second pass here."""
+    names = msg._fieldnames
+    fields = scalar_tap_fields(names, [getattr(msg, name) for name in names],
+                               lambda name, _value: msg.format_attr(name))  # text, arrays: as to_dict gives them
+    if "secret_key" in fields:  # SETUP_SIGNING: the key is never recorded
+        fields["secret_key"] = "<not recorded>"
+    return fields
+
+
+def scalar_tap_fields(names: Sequence[str], values: Sequence[Any],
+                      formatted: Callable[[str, Any], Any] | None = None) -> dict[str, Any]:
+    """The tap's fields of a message by its field names and values: an int as it is, a float as it
+    is but NaN and infinities as None (not JSON); any other value as ``formatted(name, value)``
+    gives it (default: the value itself), made JSON-safe (:func:`_json_safe`)."""
     fields: dict[str, Any] = {}
     isfinite = math.isfinite
-    for name in msg._fieldnames:
-        value = getattr(msg, name)
+    for name, value in zip(names, values, strict=True):
         kind = type(value)
         if kind is float:
             fields[name] = value if isfinite(value) else None
         elif kind is int:
             fields[name] = value
-        else:  # text, arrays: as to_dict gives them (format_attr), then JSON-safe
-            fields[name] = _json_safe(msg.format_attr(name))
-    if "secret_key" in fields:  # SETUP_SIGNING: the key is never recorded
-        fields["secret_key"] = "<not recorded>"
+        else:
+            fields[name] = _json_safe(value if formatted is None else formatted(name, value))
     return fields
 
 
