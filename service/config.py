@@ -231,10 +231,11 @@ def build_reference(config: TrajectoryReference | WaypointReference, base_dir: P
     return Trajectory(config.curve(base_dir), config.warp())
 
 
-#: The planned profile fits a curve at every corner (about 2 ms each here, 1.6 times that for a car
-#: whose corners swing wide; a control step then costs the same whatever the path's length): more
-#: points than this would hold start-up for longer than about 10-15 s (a car's, 15-25 s), and are
-#: refused with this number named.
+#: The planned profile fits a curve at every corner (``bench/bench_paths.py`` prints the cost: about
+#: 5 ms a corner here on a busy machine, 1.6 times that for a car whose corners swing wide; a
+#: control step then costs the same whatever the path's length). More points than this are refused
+#: with this number named: at the limit start-up plans for about 25 s (a car's, about 40 s; a
+#: mission from the autopilot is planned off the event loop, within ``failsafe.startup_timeout_s``).
 PLANNED_PROFILE_MAX_POINTS = 5000
 
 

@@ -269,11 +269,16 @@ class ControlLoop:
                 if self.stop_requested or sample is None:
                     return self._finish(EXIT_OK, self.stop_requested or "stopped")
                 assert isinstance(reference, WaypointPath)
-                try:
-                    reference = reference.remaining_from(sample.pose)
+                try:  # planning the rest fits its corners again: off the loop, the watchdog fed meanwhile
+                    rest = await self._await_ticking(asyncio.to_thread(reference.remaining_from, sample.pose),
+                                                     self.clock() + self.config.failsafe.startup_timeout_s,
+                                                     "the rest of the path")
                 except ValueError as exc:  # e.g. a car too near its next corner to make the turn
                     log.error("cannot resume after the takeover: %s", exc)
                     return self._finish(EXIT_FAILSAFE, f"cannot resume after the takeover: {exc}")
+                if rest is None:
+                    return self._finish(EXIT_OK, self.stop_requested or "stopped")
+                reference = rest
                 continue
             return
 

@@ -7,6 +7,7 @@ the links and starts their receive tasks.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -196,7 +197,9 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None, *,
             if path.start_from_robot:
                 points = [(robot.x_m, robot.y_m), *points]
             log.info("mission: %d waypoints -> a %d-point local polyline", len(items), len(points))
-            return build_waypoint_path(points, path, config.rover)
+            # Planning fits a curve at every corner (several ms each): off the loop, which keeps the
+            # links, the heartbeat and the watchdog served meanwhile.
+            return await asyncio.to_thread(build_waypoint_path, points, path, config.rover)
 
         factory: ReferenceFactory = mission_reference
     else:

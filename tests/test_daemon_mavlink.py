@@ -9,6 +9,8 @@ import re
 import socket
 from typing import Any
 
+import pytest
+
 from service.cli import run_daemon
 from service.config import CONFIG_DIR, DaemonConfig, parse_model
 from service.runtime import RunSummary
@@ -232,3 +234,40 @@ def test_a_mission_the_rover_cannot_turn_is_refused_at_start_naming_the_leg() ->
     assert "lengthen the leg by" in summary.ended_by
     assert vehicle.received.get("SET_POSITION_TARGET_LOCAL_NED", 0) == 0
     assert not vehicle.armed
+
+
+def test_a_mission_is_planned_off_the_event_loop(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Planning fits a curve at every corner (a long mission takes seconds): it runs on a thread, so
+    the loop keeps serving the links and the watchdog. The planner here waits until a task on the
+    loop has run after planning began; on the loop itself it would wait in vain."""
+    import threading
+
+    import service.wiring
+
+    planning, loop_ran = threading.Event(), threading.Event()
+    real_build = service.wiring.build_waypoint_path
+
+    def build_when_the_loop_runs(*args: Any) -> Any:
+        planning.set()
+        assert loop_ran.wait(10.0), "the event loop did not run while the mission was planned"
+        return real_build(*args)
+
+    monkeypatch.setattr(service.wiring, "build_waypoint_path", build_when_the_loop_runs)
+    port = free_tcp_port()
+
+    async def scenario() -> RunSummary:
+        async def watch_the_loop() -> None:
+            while not planning.is_set():  # noqa: ASYNC110 (a thread sets it; asyncio has no event for that)
+                await asyncio.sleep(0.01)
+            await asyncio.sleep(0.01)
+            loop_ran.set()
+
+        async with SimulatedRover(vehicle_options(port)):
+            watcher = asyncio.create_task(watch_the_loop())
+            summary = await run_daemon(daemon_config(port), CONFIG_DIR, "test", "test config")
+            watcher.cancel()
+        return summary
+
+    summary = asyncio.run(asyncio.wait_for(scenario(), 120.0))
+    assert planning.is_set() and loop_ran.is_set()
+    assert summary.exit_code == 0 and summary.ended_by.startswith("path finished"), summary
