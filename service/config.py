@@ -655,6 +655,10 @@ class FailsafeConfig(Model):
     stop_timeout_s: PositiveFloat = Field(5.0, description="Longest smooth stop before the axes are idled anyway.")
     resume_after_takeover: bool = Field(False, description="After a pilot takeover ends, re-arm and track the rest "
                                         "of a waypoint path (False: stay idle and end the run).")
+    no_progress_s: PositiveFloat | None = Field(
+        10.0, description="The rover moved less than 5 cm and turned less than 5 degrees for this long while the "
+        "path is not finished (a car facing too far from the path to turn onto it, a rover stuck): smooth stop, "
+        "naming where it stands. None: never.")
 
 
 class RecorderConfig(Model):

@@ -1,11 +1,13 @@
 """Every condition that ends tracking other than the path itself, checked once per control cycle.
 
 In order of precedence: a device fault (a takeover when the actuator says so), no pose, a stale pose,
-a wheel that does not follow its command, a failed recorder when so configured.
+a wheel that does not follow its command, a failed recorder when so configured. After each tracker
+step: no progress (:class:`ProgressWatch`).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -13,7 +15,8 @@ from drivers.interfaces import Actuator, PoseSource
 from service.config import DaemonConfig
 from service.sinks import Telemetry
 from service.tracking.kinematics import wheel_speeds_from_twist
-from service.tracking.types import PoseSample, Twist2D
+from service.tracking.telemetry import TrackerStep
+from service.tracking.types import Pose2D, PoseSample, Twist2D, wrap_angle_rad
 
 
 @dataclass(frozen=True)
@@ -90,3 +93,49 @@ class FailsafeMonitor:
             return None
         return (f"{worst_side} wheel not following its command: commanded {worst_cmd * R:.2f} m/s, measured "
                 f"{worst_meas * R:.2f} m/s for {now - self._wheel_off_since:.2f} s")
+
+
+#: Less than this far and this much turned since the last progress is no progress.
+NO_PROGRESS_DISTANCE_M = 0.05
+NO_PROGRESS_TURN_RAD = math.radians(5.0)
+
+
+class ProgressWatch:
+    """Tracking that makes no progress: the path unfinished, the rover moved less than
+    :data:`NO_PROGRESS_DISTANCE_M` and turned less than :data:`NO_PROGRESS_TURN_RAD` for
+    ``no_progress_s``. A car facing too far from its path stalls this way: its desired point
+    waits for it, so every term of (27)-(28) goes to zero with ``v_r``, and it cannot turn
+    on the spot toward the path as a skid-steer rover does."""
+
+    def __init__(self, no_progress_s: float | None, min_turn_radius_m: float) -> None:
+        self.no_progress_s = no_progress_s
+        self.min_turn_radius_m = min_turn_radius_m
+        self._since: tuple[float, Pose2D] | None = None
+
+    def reset(self) -> None:
+        self._since = None
+
+    def check(self, now: float, step: TrackerStep) -> Ending | None:
+        """After a tracker step at ``now``: an Ending once there has been no progress for too long."""
+        if self.no_progress_s is None or step.finished:
+            self._since = None
+            return None
+        pose = step.pose
+        if self._since is None:
+            self._since = (now, pose)
+            return None
+        since_s, anchor = self._since
+        moved_m = math.hypot(pose.x_m - anchor.x_m, pose.y_m - anchor.y_m)
+        turned_rad = abs(wrap_angle_rad(pose.theta_rad - anchor.theta_rad))
+        if moved_m >= NO_PROGRESS_DISTANCE_M or turned_rad >= NO_PROGRESS_TURN_RAD:
+            self._since = (now, pose)
+            return None
+        if now - since_s < self.no_progress_s:
+            return None
+        cause = (f"no progress: the rover moved {moved_m:.2f} m and turned {math.degrees(turned_rad):.0f} deg in "
+                 f"{now - since_s:.1f} s with the path unfinished, {step.e_L_m:+.2f} m beside and "
+                 f"{math.degrees(step.e_theta_rad):+.0f} deg off the point it tracks")
+        if self.min_turn_radius_m > 0.0:
+            cause += (f" (a rover with rover.min_turn_radius_m {self.min_turn_radius_m:g} m cannot turn on the spot "
+                      "toward its path: start it facing along the path, or drive it onto the path)")
+        return Ending(cause, "failsafe")

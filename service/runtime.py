@@ -41,7 +41,7 @@ from typing import Any
 
 from drivers.interfaces import Actuator, DriverError, PoseSource
 from service.config import DaemonConfig
-from service.failsafes import Ending, FailsafeMonitor
+from service.failsafes import Ending, FailsafeMonitor, ProgressWatch
 from service.recording.channels import feedback_message
 from service.schedule import FixedRateSchedule
 from service.sinks import NoTelemetry, Telemetry
@@ -200,6 +200,7 @@ class ControlLoop:
         if config.control.react_to_pose:
             pose_source.on_new_sample(self.schedule.wake)
         self.failsafes = FailsafeMonitor(config, pose_source, actuator, self.telemetry, lambda: self._last_command)
+        self.progress_watch = ProgressWatch(config.failsafe.no_progress_s, config.rover.min_turn_radius_m)
         self._metrics = MetricsAccumulator()
         self._goal: Pose2D | None = None
         self._rest_distance_m: float | None = None
@@ -325,6 +326,7 @@ class ControlLoop:
         t0 = self.clock()
         finished_at: float | None = None
         self._goal = tracker.reference.goal
+        self.progress_watch.reset()
         self.schedule.restart(t0)
         while True:
             now = await self.schedule.wait_for_deadline()
@@ -377,6 +379,9 @@ class ControlLoop:
             self._metrics.add(step)
             self.summary.tracker_steps += 1
             self._progress(now, step)
+            stalled = self.progress_watch.check(now, step)
+            if stalled is not None:
+                return stalled
             if step.finished:
                 finished_at = now if finished_at is None else finished_at
                 goal = tracker.reference.goal

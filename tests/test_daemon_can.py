@@ -17,6 +17,7 @@ from service.config import ConfigError
 from tests.daemon_harness import (
     assert_commands_within_acceleration_limits,
     final_distance,
+    merge,
     run,
     straight_config,
 )
@@ -217,3 +218,31 @@ def test_a_missing_can_interface_is_a_clear_start_up_error(tmp_path: Path) -> No
     assert result.returncode == 3
     assert "cannot start: cannot open CAN interface 'socketcan' channel 'nosuchcan9'" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+CAR_ROVER = {"min_turn_radius_m": 0.9, "limits": {"max_speed_mps": 1.0, "max_turn_rate_radps": 1.5,
+                                                  "max_wheel_speed_mps": 1.2, "max_accel_mps2": 0.8,
+                                                  "max_ang_accel_radps2": 2.0}}
+FACING_AWAY = {"x_m": 0.0, "y_m": 0.0, "theta_rad": 2.6}  # 149 degrees off the path's heading
+
+
+def test_a_car_facing_away_from_its_path_stops_named_as_no_progress() -> None:
+    """A car that cannot turn on the spot, started facing 149 degrees away from its path, stalls: its
+    desired point waits for it, and every term of (27)-(28) goes to zero with v_r. The run ends
+    as a failsafe that says so, and where it stands, not as a rover left 'tracking' forever."""
+    summary, observer, config = run(merge(straight_config(), {
+        "rover": CAR_ROVER, "pose_source": {"initial_pose": FACING_AWAY}, "sim": {"initial_pose": FACING_AWAY},
+        "failsafe": {"no_progress_s": 3.0}}))
+    assert summary.exit_code == 1, summary
+    cause = summary.ended_by
+    assert cause.startswith("no progress: the rover moved 0.0"), cause
+    assert "with the path unfinished" in cause and "rover.min_turn_radius_m 0.9 m cannot turn on the spot" in cause
+    assert_commands_within_acceleration_limits(observer, config)
+
+
+def test_the_same_start_on_a_skid_steer_rover_pivots_and_finishes() -> None:
+    """The watch is no progress, not a large error: a rover that turns on the spot makes it."""
+    summary, _, _ = run(merge(straight_config(), {
+        "pose_source": {"initial_pose": FACING_AWAY}, "sim": {"initial_pose": FACING_AWAY},
+        "failsafe": {"no_progress_s": 3.0}}))
+    assert summary.exit_code == 0 and summary.ended_by.startswith("path finished"), summary
