@@ -110,6 +110,7 @@ class BatchPlant:
                             & (params.slip_std == 0.0))
         self._lag = params.motor_time_constant_s > 0.0
         self._trapezoid = self._lag | np.isfinite(params.max_wheel_accel_radps2)
+        self._uniform_rows()
         # Noise: unit normals in the scalar plant's draw order, one table per distinct seed.
         seeds = params.seed.astype(np.int64)
         unique, self._seed_row = np.unique(seeds, return_inverse=True)
@@ -135,6 +136,18 @@ class BatchPlant:
                      "cmd_left", "cmd_right", "_ideal_rows", "_lag", "_trapezoid", "_seed_row"):
             setattr(self, name, getattr(self, name)[rows])
         self._lag_factor = None
+        self._uniform_rows()
+
+    def _uniform_rows(self) -> None:
+        """Which per-candidate choices of the step are the same for every row (most batches: one
+        rover), so that its ``np.where`` between the two branches is skipped (it would pick one)."""
+        p = self.p
+        self._no_ideal_row = not self._ideal_rows.any()
+        self._all_lag = bool(self._lag.all())
+        self._all_trapezoid = bool(self._trapezoid.all())
+        self._all_slip_noisy = bool((p.slip_std > 0.0).all())
+        self._all_encoder_noisy = bool((p.encoder_noise_rad > 0.0).all())
+        self._all_counted = bool((p.encoder_counts_per_rev > 0).all())
 
     def set_command(self, left_radps: Array, right_radps: Array) -> None:
         self.cmd_left, self.cmd_right = left_radps, right_radps
@@ -147,7 +160,7 @@ class BatchPlant:
                 self._lag_factor = (dt_s, 1.0 - np.exp(-dt_s / p.motor_time_constant_s))
         with np.errstate(invalid="ignore"):
             lagged = current + (command - current) * self._lag_factor[1]
-        target = np.where(self._lag, lagged, command)
+        target = lagged if self._all_lag else np.where(self._lag, lagged, command)
         max_change = p.max_wheel_accel_radps2 * dt_s
         return current + np.maximum(-max_change, np.minimum(max_change, target - current))
 
@@ -159,7 +172,7 @@ class BatchPlant:
         self._slip_draws += 1
         # random.gauss(mu, sigma) is mu + z * sigma.
         drawn = np.minimum(1.0, np.maximum(0.0, p.slip_fraction + z * p.slip_std))
-        return np.where(p.slip_std > 0.0, drawn, p.slip_fraction)
+        return drawn if self._all_slip_noisy else np.where(p.slip_std > 0.0, drawn, p.slip_fraction)
 
     def step(self, dt_s: float) -> None:
         p = self.p
@@ -172,12 +185,16 @@ class BatchPlant:
             self.x_m, self.y_m, self.theta_rad = integrate_arc(self.x_m, self.y_m, self.theta_rad, v, w, dt_s)
             return
         # (An ideal candidate in a mixed batch takes its command at once, as the scalar plant's own branch.)
-        after_left = np.where(self._ideal_rows, self.cmd_left,
-                              self._next_wheel_speed(self.left_radps, self.cmd_left, dt_s))
-        after_right = np.where(self._ideal_rows, self.cmd_right,
-                               self._next_wheel_speed(self.right_radps, self.cmd_right, dt_s))
-        mean_left = np.where(self._trapezoid, 0.5 * (self.left_radps + after_left), after_left)
-        mean_right = np.where(self._trapezoid, 0.5 * (self.right_radps + after_right), after_right)
+        after_left = self._next_wheel_speed(self.left_radps, self.cmd_left, dt_s)
+        after_right = self._next_wheel_speed(self.right_radps, self.cmd_right, dt_s)
+        if not self._no_ideal_row:
+            after_left = np.where(self._ideal_rows, self.cmd_left, after_left)
+            after_right = np.where(self._ideal_rows, self.cmd_right, after_right)
+        if self._all_trapezoid:
+            mean_left, mean_right = 0.5 * (self.left_radps + after_left), 0.5 * (self.right_radps + after_right)
+        else:
+            mean_left = np.where(self._trapezoid, 0.5 * (self.left_radps + after_left), after_left)
+            mean_right = np.where(self._trapezoid, 0.5 * (self.right_radps + after_right), after_right)
         self.left_pos_rad = self.left_pos_rad + mean_left * dt_s
         self.right_pos_rad = self.right_pos_rad + mean_right * dt_s
         self.left_radps, self.right_radps = after_left, after_right
@@ -195,12 +212,14 @@ class BatchPlant:
         if self._encoder_table is not None:
             z = self._encoder_table[self._seed_row, self._encoder_draws]
             self._encoder_draws += 1
-            position_rad = np.where(p.encoder_noise_rad > 0.0, position_rad + z * p.encoder_noise_rad, position_rad)
+            noisy = position_rad + z * p.encoder_noise_rad
+            position_rad = noisy if self._all_encoder_noisy else np.where(p.encoder_noise_rad > 0.0, noisy,
+                                                                           position_rad)
         counts = p.encoder_counts_per_rev
         with np.errstate(divide="ignore", invalid="ignore"):
             rad_per_count = 2.0 * math.pi / counts
             quantised = np.round(position_rad / rad_per_count) * rad_per_count
-        return np.where(counts > 0, quantised, position_rad)
+        return quantised if self._all_counted else np.where(counts > 0, quantised, position_rad)
 
 
 @dataclass(frozen=True)
@@ -394,12 +413,16 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
     trace: dict[str, list[Array]] = {name: [] for name in TRACE_NAMES} if record else {}
     last_t: float | None = None
     done_steps = 0
+    #: No run's time is up before this step (the test below is skipped until then).
+    time_up_after = -1 if last_step is None else int(last_step.min())
     for k in range(n_steps + 1):
         t_s = k * run.dt_s
-        if last_step is not None:  # a run whose time is up stops counting
+        if last_step is not None and k > time_up_after:  # a run whose time is up stops counting
             if together is not None:  # timed out: this id cannot have every run arrive
                 hopeless[together[running & (last_step < k)]] = True
             running &= last_step >= k
+            later = last_step[last_step >= k]
+            time_up_after = int(later.min()) if later.size else n_steps
         dt_s = 0.0 if last_t is None else t_s - last_t
         if run.odometry:
             left, right = plant.measured_wheel_positions_rad()
