@@ -614,6 +614,9 @@ class BatchPlannedPath:
             cx, cy, r = self._blocks(i)
             self._block_cx[i, :cx.size], self._block_cy[i, :cy.size], self._block_r[i, :r.size] = cx, cy, r
         self._block_ids = np.arange(width)
+        #: Each piece's blocks (a straight: none): a search reads the columns its rows' corners use.
+        self._block_count = np.array([self._blocks(i)[0].size if c else 0 for i, c in enumerate(self._is_corner)],
+                                     dtype=np.int64)
         # Each corner's samples followed by 3 blocks' worth of copies of its last one, as rows of
         # three blocks from any sample on: a search window is one row of these (a contiguous copy),
         # and past the corner's end it meets copies of the last sample, never the next piece's.
@@ -635,8 +638,12 @@ class BatchPlannedPath:
         """The flat index of each point's closest sample of its own corner ``index``: the first
         smallest squared distance, as :meth:`CornerPiece.closest_along_m`'s loop finds it. Searched
         in the three blocks about the nearest block centre; a point for which any other block could
-        hold a sample as close (by its centre's distance less its radius) is searched in full."""
-        centre_dx, centre_dy = self._block_cx[index] - px[:, None], self._block_cy[index] - py[:, None]
+        hold a sample as close (by its centre's distance less its radius) is searched in full. Only
+        the block columns of the widest of these corners are read (the table's padding past a
+        corner's own blocks is never nearest, never in doubt)."""
+        width = int(self._block_count[index].max())
+        centre_dx = self._block_cx[:, :width][index] - px[:, None]
+        centre_dy = self._block_cy[:, :width][index] - py[:, None]
         to_centre_sq = centre_dx * centre_dx + centre_dy * centre_dy
         nearest = np.argmin(to_centre_sq, axis=1)
         first_block = np.maximum(nearest - 1, 0)
@@ -647,10 +654,10 @@ class BatchPlannedPath:
         best_sq = d_sq[rows, pick]
         # (a copy of the last sample past the end is the last sample: the first of them is picked)
         best = np.minimum(first_block * _BLOCK + pick, self._count[index] - 1) + self._offset[index]
-        blocks = self._block_ids
+        blocks = self._block_ids[:width]
         in_window = (blocks >= first_block[:, None]) & (blocks <= first_block[:, None] + 2)
         # A block could hold a sample as close when its centre is within that distance plus its radius.
-        reach = np.sqrt(best_sq)[:, None] * (1.0 + 1e-9) + 1e-12 + self._block_r[index]
+        reach = np.sqrt(best_sq)[:, None] * (1.0 + 1e-9) + 1e-12 + self._block_r[:, :width][index]
         unsure = np.flatnonzero(np.any(~in_window & (to_centre_sq <= reach * reach), axis=1))
         for i in np.unique(index[unsure]):
             rows_i = unsure[index[unsure] == i]
