@@ -490,7 +490,8 @@ class BatchPlannedPath:
         self._d_interval = np.broadcast_to(self._interval_lo, (n,)).copy()
 
     def _rows_of_reference(self) -> None:
-        """Each row's reference's figures (scalars for one reference)."""
+        """Each row's reference's figures (scalars for one reference), and the same for the rows
+        twice over (the two planned speeds of a step are worked out in one pass)."""
         if not self._multi:
             self._base = np.zeros(self._which.size, dtype=np.int64)
             self._top: int | IntArray = len(self._pieces) - 1
@@ -498,11 +499,14 @@ class BatchPlannedPath:
             self._len_row: float | Array = self.length_m
             self._interval_lo: int | IntArray = 0
             self._interval_hi: int | IntArray = self._speed_bounds.size - 2
-            return
-        w = self._which
-        self._base, self._top = self._ref_base[w], self._ref_top[w]
-        self._shift, self._len_row = self._ref_shift[w], self._ref_length[w]
-        self._interval_lo, self._interval_hi = self._ref_interval_lo[w], self._ref_interval_hi[w]
+        else:
+            w = self._which
+            self._base, self._top = self._ref_base[w], self._ref_top[w]
+            self._shift, self._len_row = self._ref_shift[w], self._ref_length[w]
+            self._interval_lo, self._interval_hi = self._ref_interval_lo[w], self._ref_interval_hi[w]
+        self._figures_twice = (_twice(self._shift), _twice(self._len_row), _twice_index(self._base),
+                               _twice_index(self._top), _twice_index(self._interval_lo),
+                               _twice_index(self._interval_hi))
 
     def take(self, rows: IntArray) -> None:
         self.s_d_m, self.s_robot_m = self.s_d_m[rows], self.s_robot_m[rows]
@@ -560,15 +564,16 @@ class BatchPlannedPath:
         last = np.maximum(self._piece_of(self.s_d_m, self._d_piece), first)
         best_sq = np.full(x.shape, np.inf)
         best_s, best_index = self.s_robot_m.copy(), first.copy()
-        for step in range(int((last - first).max()) + 1):
-            index = np.minimum(first + step, self._top)
-            valid = first + step <= last
-            corner = valid & self._is_corner[index]
-            straight = valid & ~self._is_corner[index]
-            for rows, is_corner in ((np.flatnonzero(straight), False), (np.flatnonzero(corner), True)):
+        span = last - first
+        for step in range(int(span.max()) + 1):
+            live = np.flatnonzero(span >= step)  # the rows with a piece this far on (after the first, few)
+            index = first[live] + step
+            corner = self._is_corner[index]
+            for part, is_corner in ((~corner, False), (corner, True)):
+                rows = live[part]
                 if rows.size == 0:
                     continue
-                i, px, py = index[rows], x[rows], y[rows]
+                i, px, py = index[part], x[rows], y[rows]
                 if is_corner:
                     along = (self._closest_samples(i, px, py) - self._offset[i]) * self._ds[i]
                     g, f = self._corner_point(i, along)
@@ -615,8 +620,7 @@ class BatchPlannedPath:
             self._block_cx[i, :cx.size], self._block_cy[i, :cy.size], self._block_r[i, :r.size] = cx, cy, r
         self._block_ids = np.arange(width)
         #: Each piece's blocks (a straight: none): a search reads the columns its rows' corners use.
-        self._block_count = np.array([self._blocks(i)[0].size if c else 0 for i, c in enumerate(self._is_corner)],
-                                     dtype=np.int64)
+        self._block_count = np.count_nonzero(np.isfinite(self._block_cx), axis=1)
         # Each corner's samples followed by 3 blocks' worth of copies of its last one, as rows of
         # three blocks from any sample on: a search window is one row of these (a contiguous copy),
         # and past the corner's end it meets copies of the last sample, never the next piece's.
@@ -761,11 +765,13 @@ class BatchPlannedPath:
         free, most = self.free_lead_m, self.max_lead_m
         with np.errstate(divide="ignore", invalid="ignore"):  # most == free: np.where never picks the ramp
             lead_factor = np.where(lead <= free, 1.0, np.where(lead >= most, 0.0, (most - lead) / (most - free)))
-        figures = (self._shift, length, self._base, self._top, self._interval_lo, self._interval_hi)
         self._d_interval = _settle(self._speed_bounds, self.s_d_m, self._d_interval, self._interval_lo,
                                    self._interval_hi)
-        planned = np.minimum(self._planned_speed(ahead_m, *figures, hint=self._d_interval),
-                             self._planned_speed(self.s_d_m, *figures, interval=self._d_interval))
+        ahead_interval = _settle(self._speed_bounds, ahead_m, self._d_interval, self._interval_lo, self._interval_hi)
+        # The planned speed ahead and at the desired point, in one pass (the rows twice over).
+        both = self._planned_speed(np.concatenate([ahead_m, self.s_d_m]), *self._figures_twice,
+                                   interval=np.concatenate([ahead_interval, self._d_interval]))
+        planned = np.minimum(both[:ahead_m.size], both[ahead_m.size:])
         target = planned * _start_ramp(t_s, self.tau_s) * lead_factor
         if smoothing_s <= 0.0:
             self._v_r = target
@@ -776,6 +782,16 @@ class BatchPlannedPath:
                                              want_pose=False, hint=self._d_piece)
         x, y, th, _ = self._pose_kappa_at(self.s_d_m, want_kappa=False, piece=self._d_piece)
         return BatchDesired(x, y, th, self._v_r, self._v_r * kappa, self.s_d_m >= length)
+
+
+def _twice(value: float | Array) -> float | Array:
+    """Per-row figures for the rows twice over (one for all stays one)."""
+    return np.concatenate([value, value]) if isinstance(value, np.ndarray) else value
+
+
+def _twice_index(value: int | IntArray) -> int | IntArray:
+    """:func:`_twice` of indices."""
+    return np.concatenate([value, value]) if isinstance(value, np.ndarray) else value
 
 
 def _settle(starts: Array, s_m: Array, index: IntArray, lo: int | IntArray, hi: int | IntArray) -> IntArray:
