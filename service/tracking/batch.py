@@ -621,6 +621,8 @@ class BatchPlannedPath:
         self._block_ids = np.arange(width)
         #: Each piece's blocks (a straight: none): a search reads the columns its rows' corners use.
         self._block_count = np.count_nonzero(np.isfinite(self._block_cx), axis=1)
+        #: Most corners have about this many blocks (the median): a search splits off the rows on wider ones.
+        self._common_blocks = int(np.median(self._block_count[self._is_corner])) if corners else width
         # Each corner's samples followed by 3 blocks' worth of copies of its last one, as rows of
         # three blocks from any sample on: a search window is one row of these (a contiguous copy),
         # and past the corner's end it meets copies of the last sample, never the next piece's.
@@ -644,8 +646,16 @@ class BatchPlannedPath:
         in the three blocks about the nearest block centre; a point for which any other block could
         hold a sample as close (by its centre's distance less its radius) is searched in full. Only
         the block columns of the widest of these corners are read (the table's padding past a
-        corner's own blocks is never nearest, never in doubt)."""
-        width = int(self._block_count[index].max())
+        corner's own blocks is never nearest, never in doubt); the rows on corners wider than most
+        are searched apart, so that the others read no more columns than most corners have."""
+        counts = self._block_count[index]
+        width = int(counts.max())
+        common = counts <= self._common_blocks
+        if width > self._common_blocks and common.any():
+            best = np.empty(index.size, dtype=np.int64)
+            for part in (common, ~common):
+                best[part] = self._closest_samples(index[part], px[part], py[part])
+            return best
         centre_dx = self._block_cx[:, :width][index] - px[:, None]
         centre_dy = self._block_cy[:, :width][index] - py[:, None]
         to_centre_sq = centre_dx * centre_dx + centre_dy * centre_dy
