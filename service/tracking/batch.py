@@ -467,6 +467,9 @@ class BatchPlannedPath:
             rows += [np.pad(table, ((0, 0), (0, width - table.shape[1])), mode="edge"),
                      table[:1, :1].repeat(width, 1)]
         self._speed_pieces = np.concatenate(rows)
+        #: Where a row of the table names a piece its earlier columns do not (the padding repeats them).
+        self._speed_new = np.stack([(self._speed_pieces[:, :column] != self._speed_pieces[:, column, None]).all(axis=1)
+                                    for column in range(width)], axis=1)
         self._speed_bounds = np.concatenate([t[0] for t in tables])
         self._speed_bounds_shifted = self._speed_bounds + np.repeat(self._ref_shift, [t[0].size for t in tables])
         sizes = [t[0].size for t in tables]
@@ -742,8 +745,10 @@ class BatchPlannedPath:
         elif interval is None:
             interval = np.clip(np.searchsorted(self._speed_bounds, s_m, side="right") - 1, lo, hi)
         candidates = self._speed_pieces[interval]
-        for column in range(candidates.shape[1]):
-            speed = np.minimum(speed, self._piece_limit(candidates[:, column], s_m, a, lag))
+        new = self._speed_new[interval]
+        for column in range(candidates.shape[1]):  # (a row's padding repeats its pieces: each is taken once)
+            rows = np.flatnonzero(new[:, column])
+            speed[rows] = np.minimum(speed[rows], self._piece_limit(candidates[rows, column], s_m[rows], a, lag))
         on_path = (s_m >= 0.0) & (s_m <= length)
         if not on_path.all():  # off the path (never while tracking): every piece of its reference
             off = np.flatnonzero(~on_path)
