@@ -268,6 +268,32 @@ def test_the_pruned_search_finds_the_first_closest_sample_anywhere_about_a_corne
 
 
 
+def test_rows_on_corners_of_many_widths_in_one_search_each_find_their_own_first_closest_sample() -> None:
+    # Several references in one batch: corners of different block counts, so a search over rows on
+    # all of them at once splits off the rows on corners wider than most (the others read fewer
+    # columns than the table has); every row must still get the first closest sample of its corner.
+    references = [planned(PATHS[name], limits_of(0.5, 0.1, tolerance_m=tolerance))
+                  for name in ("ell", "slanted", "hairpin") for tolerance in (0.05, 0.3)]
+    batched = BatchPlannedPath(references, 1, np.zeros(1, dtype=np.int64))
+    corners = [(i, p) for i, p in enumerate(batched._pieces) if isinstance(p, CornerPiece)]
+    widths = {int(batched._block_count[i]) for i, _ in corners}
+    assert len(widths) >= 2 and batched._common_blocks < max(widths) == batched._block_cx.shape[1]
+    rng = np.random.default_rng(3)
+    index, px, py, want = [], [], [], []
+    for i, piece in corners:
+        xs, ys = np.array(piece.xs), np.array(piece.ys)
+        x = rng.uniform(xs.min() - 0.5, xs.max() + 0.5, 200)
+        y = rng.uniform(ys.min() - 0.5, ys.max() + 0.5, 200)
+        index.append(np.full(x.size, i))
+        px.append(x)
+        py.append(y)
+        want += (np.array(first_closest(piece, x, y)) + batched._offset[i]).tolist()
+    order = rng.permutation(len(want))  # the rows of every corner interleaved
+    got = batched._closest_samples(np.concatenate(index)[order], np.concatenate(px)[order],
+                                   np.concatenate(py)[order])
+    assert got.tolist() == np.array(want)[order].tolist()
+
+
 def test_every_search_window_of_a_corner_holds_its_own_samples_then_copies_of_its_last() -> None:
     # A window of three blocks from any of the corner's samples on: the samples from there, and
     # past the corner's end its last sample again (never the next corner's, nor the first's).
