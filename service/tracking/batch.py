@@ -20,7 +20,7 @@ from typing import Literal, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from service.tracking.geometry import Polyline
+from service.tracking.geometry import VERTEX_M, Polyline
 from service.tracking.paths import PlannedWaypointPath, Reference, Trajectory, WaypointPath
 from service.tracking.predictor import PredictorParams, lagged_twist, predict_pose
 from service.tracking.speed_profile import CornerPiece
@@ -887,9 +887,9 @@ def batch_reference(reference: Reference, n: int, dt_s: float, n_steps: int) -> 
 
 
 class BatchPathDistance:
-    """Each candidate's distance to a polyline, searched within ``window_m`` of arc length about
-    its last closest point (after a first global search), as :class:`PathTracker` does. Several
-    polylines: candidate ``i`` measured against ``path[which[i]]``."""
+    """Each candidate's distance to a polyline, searched from the segment of its last closest point
+    (the path's start at first) to ``window_m`` of arc length ahead of it, as :class:`PathTracker`
+    does. Several polylines: candidate ``i`` measured against ``path[which[i]]``."""
 
     def __init__(self, path: Polyline | Sequence[Polyline], n: int, window_m: float = 3.0,
                  which: IntArray | None = None, direct_segments: int | None = None) -> None:
@@ -946,13 +946,14 @@ class BatchPathDistance:
         changes each distance by at most ``d``: until the row has moved by half that margin in all
         (and while its window keeps the same segments), its closest segment is among those three,
         and only they are measured."""
+        base, top = self._ref_base[self._which], self._ref_top[self._which]
         if self._first:
-            first, last = self._ref_base[self._which], self._ref_top[self._which]
+            first = base
+            last = _settle(self._start, np.full(x.size, self.window_m), base, base, top)
             self._anchor, self._margin_m = first.copy(), np.zeros(x.size)
             self._moved_m = np.zeros(x.size)
         else:
-            base, top = self._ref_base[self._which], self._ref_top[self._which]
-            first = _settle(self._start, self.s_m - self.window_m, self._span[:, 0], base, top)
+            first = _settle(self._start, self.s_m - VERTEX_M, self._span[:, 0], base, top)
             last = _settle(self._start, self.s_m + self.window_m, self._span[:, 1], base, top)
         best_sq: Array = np.empty(x.shape)
         best_s: Array = np.empty(x.shape)

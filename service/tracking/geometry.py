@@ -74,15 +74,17 @@ class Polyline:
         along = min(s_m - self.starts_m[index], self.lengths_m[index])
         return ax + along * math.cos(heading), ay + along * math.sin(heading), heading
 
-    def project(self, x_m: float, y_m: float, near_s_m: float | None = None, window_m: float = math.inf) -> Projection:
+    def project(self, x_m: float, y_m: float, near_s_m: float | None = None, window_m: float = math.inf,
+                behind_m: float | None = None) -> Projection:
         """The closest point of the path to ``(x, y)``; only among the segments within
-        ``window_m`` of arc length from ``near_s_m`` when given (a path that crosses itself
-        is then followed in order)."""
+        ``window_m`` of arc length ahead of ``near_s_m`` and ``behind_m`` (default: ``window_m``)
+        behind it, when given (a path that crosses itself is then followed in order)."""
         top = len(self.lengths_m) - 1
         first, last = 0, top
         if near_s_m is not None and math.isfinite(window_m):  # (segment_of, inlined: this runs every step)
             starts = self.starts_m
-            first = min(max(bisect.bisect_right(starts, near_s_m - window_m) - 1, 0), top)
+            back_m = window_m if behind_m is None else behind_m
+            first = min(max(bisect.bisect_right(starts, near_s_m - back_m) - 1, 0), top)
             last = min(max(bisect.bisect_right(starts, near_s_m + window_m) - 1, 0), top)
         best_sq = math.inf
         best_index, best_along, best_dx, best_dy = -1, 0.0, 0.0, 0.0
@@ -123,9 +125,18 @@ class Polyline:
         return found
 
 
+#: How far behind the last closest point the search of :class:`PathTracker` begins: a closest point
+#: at a vertex keeps both its segments (the one before it too; the arc lengths of a vertex from its
+#: two segments may differ in the last bits).
+VERTEX_M = 1e-6
+
+
 class PathTracker:
-    """The rover's closest point on a polyline followed step by step (a window of arc length
-    about the last one, after a first global search), and the figures of how it keeps to it:
+    """The rover's closest point on a polyline followed step by step, in order: searched from the
+    segment of the last one (from the path's start at first) to ``window_m`` of arc length ahead
+    of it, as the reference follows the rover (a path that folds back or crosses itself, or a
+    trajectory that laps its own curve, is measured where the rover is along it, not on a
+    neighbouring branch). And the figures of how it keeps to it:
     the signed cross-track error, and the overshoot past each corner (how far outside the
     turn the rover gets while its closest point is within ``corner_zone_m`` of the corner).
     A corner's zone reaches at most :data:`ZONE_SHARE` of the way to the next corner on either
@@ -149,7 +160,7 @@ class PathTracker:
         self.s_m: float | None = None
 
     def project(self, x_m: float, y_m: float) -> Projection:
-        projection = self.path.project(x_m, y_m, self.s_m, self.window_m)
+        projection = self.path.project(x_m, y_m, 0.0 if self.s_m is None else self.s_m, self.window_m, VERTEX_M)
         self.s_m = projection.s_m
         return projection
 

@@ -470,11 +470,13 @@ def test_a_rover_on_the_planned_path_searches_only_its_own_pieces_when_another_s
 
 @pytest.mark.usefixtures("each_distance_search")
 def test_a_point_that_jumps_across_the_origin_is_measured_against_every_segment_again() -> None:
-    # A square about the origin, every segment within the window: after the first search a row
-    # measures only its anchor and the anchor's neighbours while it cannot have left them. Each
-    # rover jumps to the opposite side (by x only, by y only, by both): its closest segment is then
-    # the one facing its last, which only a search of the whole window finds.
-    square = Polyline([(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (-1.0, -0.9)])
+    # Twice round a square about the origin, every segment within the window: after the first
+    # search a row measures only its anchor and the anchor's neighbours while it cannot have left
+    # them. Each rover jumps to the opposite side (by x only, by y only, by both): its closest
+    # segment is then the one facing its last (on the second lap where the first lap's is behind
+    # it: the path is followed in order), which only a search of the whole window finds.
+    square = Polyline([(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0), (1.0, 1.0),
+                       (-1.0, 1.0), (-1.0, -0.9)])
     walks = [[(0.9, 0.1), (-0.9, 0.1)], [(0.1, 0.9), (0.1, -0.9)], [(0.3, -0.9), (-0.3, 0.9)],
              [(0.2, -0.95), (0.2, -0.9)]]
     distance = BatchPathDistance(square, len(walks), window_m=100.0)
@@ -527,12 +529,21 @@ def test_a_rover_with_fewer_segments_in_its_window_than_another_measures_only_it
 
 
 @pytest.mark.usefixtures("each_distance_search")
-def test_a_point_equally_far_from_the_anchors_two_neighbours_takes_the_first() -> None:
-    # A U: anchored on its bottom, the rover moves up between the legs, 1 m from each: the first
-    # (the left leg, arc length 0.5) is its closest point, as in the scalar tracker.
+def test_a_point_equally_far_from_the_anchor_and_its_next_takes_the_first() -> None:
+    # An L: anchored on its first leg, the rover moves to the bisector of the corner, 0.5 m from
+    # each leg: the first (the anchor, arc length 1.5) is its closest point, as in the scalar tracker.
+    corner = Polyline([(0.0, 0.0), (2.0, 0.0), (2.0, 2.0)])
+    distance = measure_both(corner, 100.0, [[(1.0, 0.3), (1.5, 0.5)]])
+    assert distance.s_m[0] == pytest.approx(1.5, **EXACT)
+
+
+@pytest.mark.usefixtures("each_distance_search")
+def test_a_segment_behind_the_last_closest_point_is_not_searched() -> None:
+    # A U: anchored on its bottom, the rover moves up between the legs, 1 m from each. The left
+    # leg is behind its closest point (the path is followed in order): the right leg is closest.
     u = Polyline([(0.0, 2.0), (0.0, 0.0), (2.0, 0.0), (2.0, 2.0)])
     distance = measure_both(u, 100.0, [[(1.0, 0.3), (1.0, 1.5)]])
-    assert distance.s_m[0] == pytest.approx(0.5, **EXACT)
+    assert distance.s_m[0] == pytest.approx(4.0 + 1.5, **EXACT)
 
 
 @pytest.mark.usefixtures("each_distance_search")

@@ -14,7 +14,9 @@ def test_a_corners_zone_reaches_at_most_0_45_of_the_way_to_the_next_corner() -> 
     tracker = PathTracker(U_TURN)
     assert [c.s_m for c in tracker.corners] == [4.0, 6.0]
     assert tracker.zones == [pytest.approx((4.0 - 1.5, 4.0 + 0.9)), pytest.approx((6.0 - 0.9, 6.0 + 1.5))]
-    # Between them, 0.2 m that belongs to neither: a point there is near no corner.
+    # Between them, 0.2 m that belongs to neither: a point there is near no corner (the rover
+    # comes along the first leg: the tracker follows it in order).
+    assert tracker.corner_overshoot_m(tracker.project(3.5, 0.0)) == (0, 0.0)
     between = tracker.project(4.0, 1.0)
     assert between.s_m == pytest.approx(5.0) and tracker.corner_overshoot_m(between) is None
     near_first = tracker.project(4.0, 0.8)
