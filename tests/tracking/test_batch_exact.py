@@ -201,15 +201,25 @@ LIMIT_CASES = [
 ]
 
 
-def test_each_candidate_is_limited_by_its_own_limits_as_the_scalar_limiter_does() -> None:
-    dt = 0.1
-    columns = [arr([case[i] for case in LIMIT_CASES]) for i in range(9)]
+def limited_as_the_scalar_limiter_does(cases: list[tuple[float, ...]], dt: float,
+                                       exact: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Each case ``(v_c, w_c, v_prev, w_prev, *limits)`` limited as one batch, each row checked
+    against the scalar limiter on its own (bit for bit when ``exact``); the batch's ``v, w``."""
+    columns = [arr([case[i] for case in cases]) for i in range(9)]
     limits = BatchLimits(*columns[4:], wheel_radius_m=0.1, track_width_m=0.5)
     v, w = batch.apply_limits(columns[0], columns[1], columns[2], columns[3], dt, limits)
-    for i, case in enumerate(LIMIT_CASES):
+    for i, case in enumerate(cases):
         scalar_limits = RoverLimits(*case[4:], wheel_radius_m=0.1, track_width_m=0.5)
         want = apply_limits(case[0], case[1], Twist2D(case[2], case[3]), dt, scalar_limits).twist
-        assert (v[i], w[i]) == pytest.approx((want.v_mps, want.w_radps), **EXACT), f"case {i}"
+        if exact:
+            assert (v[i], w[i]) == (want.v_mps, want.w_radps), f"case {i}"
+        else:
+            assert (v[i], w[i]) == pytest.approx((want.v_mps, want.w_radps), **EXACT), f"case {i}"
+    return v, w
+
+
+def test_each_candidate_is_limited_by_its_own_limits_as_the_scalar_limiter_does() -> None:
+    v, w = limited_as_the_scalar_limiter_does(LIMIT_CASES, 0.1)
     by_hand = [(0.5, 0.2), (1.0, 0.25), (-1.5, 0.375), (0.5 / 3.0, 1.0), (0.5 / 1.5, -2.0), (2.0 / 3.0, 4.0 / 3.0),
                (0.8, 0.2), (0.2, 0.0), (-0.2, 0.0), (0.0, 0.5), (0.2, 0.2), (0.2, 0.2), (0.5, 0.2)]
     assert v.tolist() == pytest.approx([h[0] for h in by_hand], **EXACT)
@@ -535,13 +545,7 @@ def test_commands_at_rest_and_a_zero_step_are_limited_as_the_scalar_limiter_does
     cases = [(0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 10.0, 2.0, 5.0), (0.0, 0.0, 0.0, 0.0, INF, INF, INF, INF, INF),
              (0.5, -1.0, 0.0, 0.0, 1.0, 2.0, 10.0, 2.0, 5.0), (0.5, -1.0, 0.5, -1.0, 1.0, 2.0, 10.0, 2.0, 5.0),
              (0.5, 1.0, 0.2, 0.0, INF, INF, INF, INF, 5.0), (0.0, 1.0, 0.0, 1.0, 1.0, 2.0, INF, 2.0, INF)]
-    columns = [arr([case[i] for case in cases]) for i in range(9)]
-    limits = BatchLimits(*columns[4:], wheel_radius_m=0.1, track_width_m=0.5)
-    v, w = batch.apply_limits(columns[0], columns[1], columns[2], columns[3], dt, limits)
-    for i, case in enumerate(cases):
-        scalar_limits = RoverLimits(*case[4:], wheel_radius_m=0.1, track_width_m=0.5)
-        want = apply_limits(case[0], case[1], Twist2D(case[2], case[3]), dt, scalar_limits).twist
-        assert (v[i], w[i]) == (want.v_mps, want.w_radps), f"case {i}"
+    v, w = limited_as_the_scalar_limiter_does(cases, dt, exact=True)
     if dt == 0.0:  # the ones that would move stay where they were
         assert (v[2], w[2]) == (0.0, 0.0)
         assert (v[4], w[4]) == (0.2, 0.0)
