@@ -288,3 +288,11 @@ def test_a_finite_point_too_far_to_square_its_distance_is_refused_by_name() -> N
     assert line.project(1e150, 0.0).distance_m == pytest.approx(-(1e150 - 1.0))  # squares to 1e300: fine
     with pytest.raises(ValueError, match=r"project: the point \(1e\+200, 0\) is too far from the path"):
         line.project(1e200, 0.0)
+
+
+def test_a_window_without_a_point_to_centre_it_on_searches_the_whole_path() -> None:
+    # Far along a U, near its last leg: with no near_s_m the window is ignored (the whole path).
+    u = Polyline([(0.0, 0.0), (10.0, 0.0), (10.0, 1.0), (0.0, 1.0)])
+    projection = u.project(1.0, 1.1, window_m=1.0)
+    assert projection.segment == 2 and projection.s_m == pytest.approx(10.0 + 1.0 + 9.0)
+    assert projection.distance_m == pytest.approx(u.project(1.0, 1.1).distance_m)
