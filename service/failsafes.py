@@ -103,9 +103,11 @@ NO_PROGRESS_TURN_RAD = math.radians(5.0)
 class ProgressWatch:
     """Tracking that makes no progress: the path unfinished, the rover moved less than
     :data:`NO_PROGRESS_DISTANCE_M` and turned less than :data:`NO_PROGRESS_TURN_RAD` for
-    ``no_progress_s``. A car facing too far from its path stalls this way: its desired point
-    waits for it, so every term of (27)-(28) goes to zero with ``v_r``, and it cannot turn
-    on the spot toward the path as a skid-steer rover does."""
+    ``no_progress_s`` of its measurements (the time is the poses' own: a pose that stops coming
+    is the stale-pose failsafe's, never taken for a rover that stands still). A car facing too
+    far from its path stalls this way: its desired point waits for it, so every term of
+    (27)-(28) goes to zero with ``v_r``, and it cannot turn on the spot toward the path as a
+    skid-steer rover does."""
 
     def __init__(self, no_progress_s: float | None, min_turn_radius_m: float) -> None:
         self.no_progress_s = no_progress_s
@@ -115,12 +117,12 @@ class ProgressWatch:
     def reset(self) -> None:
         self._since = None
 
-    def check(self, now: float, step: TrackerStep) -> Ending | None:
-        """After a tracker step at ``now``: an Ending once there has been no progress for too long."""
+    def check(self, step: TrackerStep) -> Ending | None:
+        """After a tracker step: an Ending once its poses have shown no progress for too long."""
         if self.no_progress_s is None or step.finished:
             self._since = None
             return None
-        pose = step.pose
+        pose, now = step.pose, step.pose_measured_monotonic_s
         if self._since is None:
             self._since = (now, pose)
             return None

@@ -379,7 +379,7 @@ class ControlLoop:
             self._metrics.add(step)
             self.summary.tracker_steps += 1
             self._progress(now, step)
-            stalled = self.progress_watch.check(now, step)
+            stalled = self.progress_watch.check(step)
             if stalled is not None:
                 return stalled
             if step.finished:
