@@ -129,3 +129,19 @@ def test_the_daemon_refuses_such_a_path_before_any_device_is_touched(tmp_path: P
     config = parse_model(DaemonConfig, data, "car.yaml")
     with pytest.raises(ConfigError, match=r"^car\.yaml: control\.path: the leg from .* lengthen the leg by"):
         preflight(config, tmp_path, "car.yaml")
+
+
+def test_an_overlap_within_a_micrometre_is_rounding_and_accepted() -> None:
+    """The check's own tolerance, on the function alone: the curves' tangents may need up to 1e-6 m
+    more than the leg (rounding); more is refused."""
+    from service.tracking.geometry import Polyline
+    from service.tracking.speed_profile import refuse_overlapping_corners
+
+    polyline = Polyline([(0.0, 0.0), (4.0, 0.0), (4.0, 2.0), (8.0, 2.0)])
+    leg_m = polyline.lengths_m[1]
+    turns = [math.pi / 2, -math.pi / 2]
+    limits = profile(CAR)
+    refuse_overlapping_corners(polyline, turns, [0.0, leg_m + 1e-6], 1, limits)  # exactly at the tolerance
+    refuse_overlapping_corners(polyline, turns, [1.0, leg_m - 1.0 + 0.5e-6], 1, limits)
+    with pytest.raises(ValueError, match=r"is 2\.00 m long"):
+        refuse_overlapping_corners(polyline, turns, [1.0, leg_m - 1.0 + 2e-6], 1, limits)
