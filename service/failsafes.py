@@ -122,20 +122,20 @@ class ProgressWatch:
         if self.no_progress_s is None or step.finished:
             self._since = None
             return None
-        pose, now = step.pose, step.pose_measured_monotonic_s
+        pose, measured_s = step.pose, step.pose_measured_monotonic_s
         if self._since is None:
-            self._since = (now, pose)
+            self._since = (measured_s, pose)
             return None
         since_s, anchor = self._since
         moved_m = math.hypot(pose.x_m - anchor.x_m, pose.y_m - anchor.y_m)
         turned_rad = abs(wrap_angle_rad(pose.theta_rad - anchor.theta_rad))
         if moved_m >= NO_PROGRESS_DISTANCE_M or turned_rad >= NO_PROGRESS_TURN_RAD:
-            self._since = (now, pose)
+            self._since = (measured_s, pose)
             return None
-        if now - since_s < self.no_progress_s:
+        if measured_s - since_s < self.no_progress_s:
             return None
         cause = (f"no progress: the rover moved {moved_m:.2f} m and turned {math.degrees(turned_rad):.0f} deg in "
-                 f"{now - since_s:.1f} s with the path unfinished, {step.e_L_m:+.2f} m beside and "
+                 f"{measured_s - since_s:.1f} s with the path unfinished, {step.e_L_m:+.2f} m beside and "
                  f"{math.degrees(step.e_theta_rad):+.0f} deg off the point it tracks")
         if self.min_turn_radius_m > 0.0:
             cause += (f" (a rover with rover.min_turn_radius_m {self.min_turn_radius_m:g} m cannot turn on the spot "

@@ -15,7 +15,7 @@ import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import Literal, Protocol, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -507,9 +507,8 @@ class BatchPlannedPath:
             self._base, self._top = self._ref_base[w], self._ref_top[w]
             self._shift, self._len_row = self._ref_shift[w], self._ref_length[w]
             self._interval_lo, self._interval_hi = self._ref_interval_lo[w], self._ref_interval_hi[w]
-        self._figures_twice = (_twice(self._shift), _twice(self._len_row), _twice_index(self._base),
-                               _twice_index(self._top), _twice_index(self._interval_lo),
-                               _twice_index(self._interval_hi))
+        self._figures_twice = (_twice(self._shift), _twice(self._len_row), _twice(self._base), _twice(self._top),
+                               _twice(self._interval_lo), _twice(self._interval_hi))
 
     def take(self, rows: IntArray) -> None:
         self.s_d_m, self.s_robot_m = self.s_d_m[rows], self.s_robot_m[rows]
@@ -734,13 +733,11 @@ class BatchPlannedPath:
 
     def _planned_speed(self, s_m: Array, shift: float | Array, length: float | Array, base: int | IntArray,
                        top: int | IntArray, lo: int | IntArray, hi: int | IntArray,
-                       hint: IntArray | None = None, interval: IntArray | None = None) -> Array:
+                       interval: IntArray | None = None) -> Array:
         """``interval``: each row's interval of the speed table, known (not searched again)."""
         a, lag = self.limits.max_accel_mps2, self.limits.actuator_lag_s
         speed = _braking_speed(length - s_m, 0.0, a, lag)
-        if interval is None and hint is not None:
-            interval = _settle(self._speed_bounds, s_m, hint, lo, hi)
-        elif interval is None and self._multi:
+        if interval is None and self._multi:
             interval = _search_rows(self._speed_bounds, self._speed_bounds_shifted, s_m, shift, lo, hi)
         elif interval is None:
             interval = np.clip(np.searchsorted(self._speed_bounds, s_m, side="right") - 1, lo, hi)
@@ -799,13 +796,11 @@ class BatchPlannedPath:
         return BatchDesired(x, y, th, self._v_r, self._v_r * kappa, self.s_d_m >= length)
 
 
-def _twice(value: float | Array) -> float | Array:
+_Figure = TypeVar("_Figure", float | Array, int | IntArray)
+
+
+def _twice(value: _Figure) -> _Figure:
     """Per-row figures for the rows twice over (one for all stays one)."""
-    return np.concatenate([value, value]) if isinstance(value, np.ndarray) else value
-
-
-def _twice_index(value: int | IntArray) -> int | IntArray:
-    """:func:`_twice` of indices."""
     return np.concatenate([value, value]) if isinstance(value, np.ndarray) else value
 
 
