@@ -15,7 +15,7 @@ tuned result is never rougher than what the rover has now).
 The search: random candidates (log-uniform gains ``A, B = D, k2, k3`` of (27)-(30), and the
 speed profile's ``corner_tolerance_m`` from a few values), the current config's own among them.
 Stage 1 runs every candidate on every path on the nominal rover; stage 2 runs the best of those
-over every variation and picks the worst-case best. Ctrl-C stops the search cleanly: the best
+within the bounds over every variation and picks the worst-case best. Ctrl-C stops the search cleanly: the best
 found so far is reported, with what it was (and was not) checked on.
 """
 
@@ -57,6 +57,7 @@ STAGE2_CANDIDATES = 48
 #: Stage 1 runs this many candidates (or a tenth, if more) in full first: the 48th best of them
 #: bounds what a finalist can score, and the others stop once their cross-track alone is above it.
 FIRST_SAMPLE = 500
+FIRST_SAMPLE_FRACTION = 0.1
 #: The rest follow in rounds, each this many times the size of all before it (and the last takes
 #: what is left): each round's bound is the 48th best of every candidate run in full before it, so
 #: the bound tightens as the search goes and more of the later rounds stop early.
@@ -327,7 +328,7 @@ class TuneResult:
     stage1: dict[str, list[float]] = field(default_factory=dict)
     #: Of the candidates evaluated, those stopped part-way once they could not be finalists: a
     #: cross-track max (plus the worst RMS of their runs already finished) above the 48th best of
-    #: those run in full before them, or a run that failed or timed out.
+    #: those run in full before them, a dv or jerk past the bounds, or a run that failed or timed out.
     ruled_out_early: int = 0
 
 
@@ -336,59 +337,90 @@ def _duration_s(path: TunePath, rover: Rover) -> float:
     return 2.0 * length / rover.v0_mps + 20.0
 
 
+@dataclass(frozen=True)
+class Search:
+    """Candidates to run on every path and each of some variations, and the bounds past which one
+    stops part-way (it cannot be a finalist): its cross-track error against one path above
+    ``give_up_above_m`` (on the paths where it counts), or its per-step dv or peak jerk on any run
+    above ``dv_bound``/``jerk_bound`` (those of the choice's feasibility: they only grow as a run goes)."""
+
+    candidates: Candidates
+    variations: Sequence[Variation]
+    give_up_above_m: float = math.inf
+    dv_bound: float = math.inf
+    jerk_bound: float = math.inf
+
+
 def evaluate(rover: Rover, candidates: Candidates, paths: Sequence[TunePath], variation_set: Sequence[Variation],
              progress: Progress, stop: list[bool], references: dict[tuple[int, float], WaypointPath] | None = None,
              give_up_above_m: float = math.inf) -> tuple[Figures, bool, int]:
-    """Every candidate on every path and variation; worst cases. One run per corner tolerance and
-    path, the variations stacked as rows of it (each row its own plant); all the runs advance in one
-    lock step (:func:`sim.batch.run_batches`: measured ~12 % less CPU than a lock step per tolerance,
-    whose fixed cost per step is paid once per lock step). ``references`` keeps the planned paths
-    between calls (building one plans every corner; the batch only reads it). A candidate stops, on
-    every path, once its cross-track error against one path is above ``give_up_above_m`` (on the
-    paths where it counts). Returns the figures, whether every run finished (False when stopped),
-    and the candidate-steps simulated."""
-    figures = Figures.empty(candidates.n)
+    """Every candidate on every path and variation; worst cases (:func:`evaluate_together` of one
+    search). Returns the figures, whether every run finished (False when stopped), and the
+    candidate-steps simulated."""
+    figures, complete, steps = evaluate_together(rover, [Search(candidates, variation_set, give_up_above_m)], paths,
+                                                 progress, stop, references)
+    return figures[0], complete, steps
+
+
+def evaluate_together(rover: Rover, searches: Sequence[Search], paths: Sequence[TunePath], progress: Progress,
+                      stop: list[bool], references: dict[tuple[int, float], WaypointPath] | None = None,
+                      ) -> tuple[list[Figures], bool, int]:
+    """Every search's candidates on every path and its variations, worst cases; all of it in one
+    lock step. One run per search, corner tolerance and path, the variations stacked as rows of it
+    (each row its own plant); the runs advance together (:func:`sim.batch.run_batches`: measured
+    ~12 % less CPU than a lock step per tolerance, whose fixed cost per step is paid once per lock
+    step). ``references`` keeps the planned paths between calls (building one plans every corner;
+    the batch only reads it). A candidate stops, on every path, once one of its runs passes one of
+    its search's bounds. Returns the figures per search, whether every run finished (False when
+    stopped), and the candidate-steps simulated."""
+    figures = [Figures.empty(search.candidates.n) for search in searches]
     steps_total = 0
-    n_var = len(variation_set)
     references = {} if references is None else references
-    group_runs: list[tuple[Array, BatchRun, TunePath]] = []
-    for tolerance in sorted(set(candidates.corner_tolerance_m.tolist())):
-        rows = np.flatnonzero(candidates.corner_tolerance_m == tolerance)
-        group = candidates.take(rows)
-        n = group.n
-        stacked = np.tile(np.arange(n), n_var)
-        gains = BatchGains.neuro("discrete", group.k2[stacked], group.k3[stacked], group.A[stacked],
-                                 group.B[stacked], group.B[stacked])
-        plants = [rover.plant(variation, n) for variation in variation_set]
-        plant = BatchPlantParams(plants[0].wheel_radius_m, plants[0].track_width_m, *(
-            np.concatenate([getattr(p, name) for p in plants]) for name in (
-                "motor_time_constant_s", "max_wheel_speed_radps", "max_wheel_accel_radps2", "slip_fraction",
-                "slip_std", "encoder_counts_per_rev", "encoder_noise_rad", "seed")))
-        for index, path in enumerate(paths):
-            key = (index, tolerance)
-            if key not in references:
-                references[key] = rover.reference(path, tolerance)
-            run = BatchRun(reference=references[key], gains=gains, limits=rover.limits(n * n_var),
-                           plant=plant, initial_pose=path.start, dt_s=rover.dt_s, duration_s=_duration_s(path, rover),
-                           goal_tolerance_m=rover.config.control.goal_tolerance_m, odometry=True,
-                           give_up_above_m=math.inf if path.starts_off_path else give_up_above_m,
-                           give_up_together=rows[stacked])
-            group_runs.append((rows, run, path))
+    group_runs: list[tuple[int, Array, BatchRun, TunePath, int]] = []
+    first_id = 0  # candidates of different searches give up apart
+    for which, search in enumerate(searches):
+        candidates, n_var = search.candidates, len(search.variations)
+        for tolerance in sorted(set(candidates.corner_tolerance_m.tolist())):
+            rows = np.flatnonzero(candidates.corner_tolerance_m == tolerance)
+            group = candidates.take(rows)
+            n = group.n
+            stacked = np.tile(np.arange(n), n_var)
+            gains = BatchGains.neuro("discrete", group.k2[stacked], group.k3[stacked], group.A[stacked],
+                                     group.B[stacked], group.B[stacked])
+            plants = [rover.plant(variation, n) for variation in search.variations]
+            plant = BatchPlantParams(plants[0].wheel_radius_m, plants[0].track_width_m, *(
+                np.concatenate([getattr(p, name) for p in plants]) for name in (
+                    "motor_time_constant_s", "max_wheel_speed_radps", "max_wheel_accel_radps2", "slip_fraction",
+                    "slip_std", "encoder_counts_per_rev", "encoder_noise_rad", "seed")))
+            for index, path in enumerate(paths):
+                key = (index, tolerance)
+                if key not in references:
+                    references[key] = rover.reference(path, tolerance)
+                run = BatchRun(reference=references[key], gains=gains, limits=rover.limits(n * n_var),
+                               plant=plant, initial_pose=path.start, dt_s=rover.dt_s,
+                               duration_s=_duration_s(path, rover),
+                               goal_tolerance_m=rover.config.control.goal_tolerance_m, odometry=True,
+                               give_up_above_m=math.inf if path.starts_off_path else search.give_up_above_m,
+                               give_up_dv_above_mps=search.dv_bound, give_up_jerk_above_mps3=search.jerk_bound,
+                               give_up_together=first_id + rows[stacked])
+                group_runs.append((which, rows, run, path, n_var))
+        first_id += candidates.n
     if stop[0]:
         return figures, False, steps_total
-    sizes = [(math.floor(run.duration_s / run.dt_s + 1e-9), run.gains.n) for _, run, _ in group_runs]
-    progress.label = ", ".join(sorted({p.name for _, _, p in group_runs}))[:28]
+    sizes = [(math.floor(run.duration_s / run.dt_s + 1e-9), run.gains.n) for _, _, run, _, _ in group_runs]
+    progress.label = ", ".join(sorted({p.name for _, _, _, p, _ in group_runs}))[:28]
 
     def on_progress(k: int, _total: int) -> None:
         progress.update(sum(min(k, steps) * n for steps, n in sizes))
 
-    results = run_batches([run for _, run, _ in group_runs], on_progress=on_progress, should_stop=lambda: stop[0])
+    results = run_batches([run for _, _, run, _, _ in group_runs], on_progress=on_progress,
+                          should_stop=lambda: stop[0])
     if stop[0]:
         return figures, False, steps_total
-    for (rows, _, path), result in zip(group_runs, results, strict=True):
+    for (which, rows, _, path, n_var), result in zip(group_runs, results, strict=True):
         n = rows.size
         for v in range(n_var):
-            figures.add(rows, _rows_of(result, slice(v * n, (v + 1) * n)), not path.starts_off_path)
+            figures[which].add(rows, _rows_of(result, slice(v * n, (v + 1) * n)), not path.starts_off_path)
         steps_total += result.candidate_steps
     progress.finish_batch(sum(steps * n for steps, n in sizes))
     return figures, True, steps_total
@@ -420,7 +452,7 @@ def tune(config: DaemonConfig, config_name: str, paths: Sequence[TunePath], n_ca
     candidates = random_candidates(n_candidates, current, rng)
     variation_set = variations(rover.lag_s, extra_lag_s)
     per_candidate = sum(_duration_s(p, rover) / rover.dt_s for p in paths)
-    estimate = per_candidate * (n_candidates + STAGE2_CANDIDATES * len(variation_set))
+    estimate = per_candidate * (n_candidates + (STAGE2_CANDIDATES + 1) * len(variation_set))
     progress = Progress(estimate, show_progress)
     stop = [False]
 
@@ -435,31 +467,44 @@ def tune(config: DaemonConfig, config_name: str, paths: Sequence[TunePath], n_ca
     started = time.perf_counter()
     try:
         references: dict[tuple[int, float], WaypointPath] = {}
-        # Stage 1: a first sample in full; its 48th best objective bounds every finalist's (the
-        # objective is at least the cross-track max), so the others stop once above it: the
-        # finalists are the same as with every candidate run to its end. The rest run in rounds,
-        # each bounded by the 48th best of all run in full before it (a tighter bound, as good
-        # candidates come in); a candidate stopped above a bound is above the final 48th best too.
+        # Stage 1: a first sample in full, and beside it the current gains over every variation: their
+        # worst dv and jerk are the bounds of the choice's feasibility (unless given). A finalist must
+        # meet them on the nominal rover (its worst case over the variations can only be higher), so in
+        # the rounds that follow a candidate stops as soon as its dv or jerk passes them. The first
+        # sample's 48th best objective of those within the bounds bounds every finalist's (the objective
+        # is at least the cross-track max), so the others stop once their cross-track is above it: the
+        # finalists are the same as with every candidate run to its end. The rest run in rounds, each
+        # bounded by the 48th best of all run in full before it (a tighter bound, as good candidates come
+        # in); a candidate stopped above a bound is above the final 48th best too.
         stage1 = Figures.empty(candidates.n)
         done, steps1, complete1 = 0, 0, True
+        dv_stop = jerk_stop = math.inf
         while complete1 and done < candidates.n:
             if done == 0:
-                size, bound = max(FIRST_SAMPLE, candidates.n // 10), math.inf
+                size, bound = max(FIRST_SAMPLE, int(FIRST_SAMPLE_FRACTION * candidates.n)), math.inf
             else:
                 size = ROUND_GROWTH * done
-                full = stage1.arrived[:done] & ~stage1.ruled_out[:done] & (stage1.runs[:done] == len(paths))
+                full = (stage1.feasible(dv_stop, jerk_stop)[:done] & ~stage1.ruled_out[:done]
+                        & (stage1.runs[:done] == len(paths)))
                 ranked = np.sort(stage1.objective_m[:done][full])
                 bound = float(ranked[STAGE2_CANDIDATES - 1]) if ranked.size >= STAGE2_CANDIDATES else math.inf
             rows = np.arange(done, min(candidates.n, done + size))
-            figures_r, complete1, steps_r = evaluate(rover, candidates.take(rows), paths, variation_set[:1], progress,
-                                                     stop, references, give_up_above_m=bound)
-            stage1.put(rows, figures_r)
+            searches = [Search(candidates.take(rows), variation_set[:1], bound, dv_stop, jerk_stop)]
+            if done == 0:
+                searches.append(Search(candidates.take(np.array([0])), variation_set))
+            figures_r, complete1, steps_r = evaluate_together(rover, searches, paths, progress, stop, references)
+            stage1.put(rows, figures_r[0])
+            if done == 0 and complete1:
+                current_worst = figures_r[1]
+                dv_stop = dv_bound if dv_bound is not None else float(current_worst.dv_mps[0]) + 1e-9
+                jerk_stop = jerk_bound if jerk_bound is not None else float(current_worst.jerk_mps3[0]) + 1e-9
             steps1 += steps_r
             done = int(rows[-1]) + 1
         # Candidates stopped part-way have no figures for some path: they do not count.
         evaluated1 = stage1.runs == len(paths)
-        # The current config's bounds: its own worst figures over every variation (stage 2 includes it).
-        order = np.argsort(np.where(stage1.arrived & evaluated1, stage1.objective_m, np.inf))
+        # The finalists: the best within the bounds on the nominal rover, and the current gains (stage 2
+        # checks all of them over every variation).
+        order = np.argsort(np.where(stage1.feasible(dv_stop, jerk_stop) & evaluated1, stage1.objective_m, np.inf))
         top = np.unique(np.concatenate([[0], order[:STAGE2_CANDIDATES]]))
         finalists = candidates.take(top)
         steps2 = 0
@@ -520,8 +565,8 @@ def print_report(result: TuneResult, profile: str) -> None:
           f"({', '.join(result.paths)}); finalists checked on {result.checked}")
     if result.ruled_out_early:
         print(f"  ({result.ruled_out_early} of them stopped part-way once they could not be finalists: cross-track "
-              f"max + a finished run's RMS already worse than the {STAGE2_CANDIDATES}th best, or a run that failed "
-              "or timed out)")
+              f"max + a finished run's RMS already worse than the {STAGE2_CANDIDATES}th best, dv or jerk already "
+              "past the bounds, or a run that failed or timed out)")
     print(f"simulated {result.candidate_steps / 1e6:.1f} M candidate-steps in {result.elapsed_s:.1f} s")
     if result.stopped_early:
         print("stopped early (Ctrl-C): the best found so far")

@@ -243,11 +243,16 @@ class BatchRun:
     #: ``gave_up`` with its figures so far: a search that knows no such candidate can win spares
     #: the rest of its run.
     give_up_above_m: float = math.inf
+    #: A candidate whose largest per-step change of the speed command (m/s), or whose peak jerk of it
+    #: (m/s^3), exceeds this stops there too, marked ``gave_up``: these figures only grow as a run
+    #: goes, so a search that bounds them knows at once that the candidate cannot be chosen.
+    give_up_dv_above_mps: float = math.inf
+    give_up_jerk_above_mps3: float = math.inf
     #: Per candidate, who gives up with it: candidates of the same id (in any run of one lock step,
     #: :func:`run_batches`) give up together, the first time one of them does: once one's cross-track
     #: max plus the worst cross-track RMS of the id's runs finished so far (where the ceiling is finite)
-    #: is above its ceiling (a search's objective of max + RMS is at least that), or once one fails or
-    #: times out (the id cannot have every run arrive).
+    #: is above its ceiling (a search's objective of max + RMS is at least that), once one's dv or jerk
+    #: is above its bound, or once one fails or times out (the id cannot have every run arrive).
     give_up_together: IntArray | None = None
 
 
@@ -271,7 +276,8 @@ class BatchResult:
     candidate_steps: int
     #: Recorded per step (when asked): name -> array of shape (steps, N).
     trace: dict[str, Array] = field(default_factory=dict)
-    #: Stopped by ``give_up_above_m`` (neither arrived nor failed); None when there was no such bound.
+    #: Stopped by ``give_up_above_m`` or a dv or jerk bound (neither arrived nor failed); None when
+    #: there was no such bound.
     gave_up: BoolArray | None = None
 
 
@@ -397,7 +403,10 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
     arrived = np.zeros(n, dtype=bool)
     failed = np.zeros(n, dtype=bool)
     ceiling = np.array([r.give_up_above_m for r in runs])[which]
-    gave_up = np.zeros(n, dtype=bool) if np.isfinite(ceiling).any() else None
+    dv_ceiling = np.array([r.give_up_dv_above_mps for r in runs])[which]
+    jerk_ceiling = np.array([r.give_up_jerk_above_mps3 for r in runs])[which]
+    smoothness_bounded = bool(np.isfinite(dv_ceiling).any() or np.isfinite(jerk_ceiling).any())
+    gave_up = (np.zeros(n, dtype=bool) if np.isfinite(ceiling).any() or smoothness_bounded else None)
     together: IntArray | None = None
     if gave_up is not None and all(r.give_up_together is not None for r in runs):
         together = np.concatenate([np.asarray(r.give_up_together, dtype=np.int64) for r in runs])
@@ -462,15 +471,18 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
             d = distance.distance(x, y)
             np.add(f["sum_sq"], d * d, out=f["sum_sq"], where=running)
             np.maximum(f["max_xt"], d, out=f["max_xt"], where=running)
-            if gave_up is not None:
-                if together is not None:
-                    over = running & (f["max_xt"] + finished_rms[together] > ceiling)
-                    hopeless[together[over]] = True
-                    over = running & hopeless[together]
-                else:
-                    over = running & (f["max_xt"] > ceiling)
-                gave_up[index[over]] = True
-                running &= ~over
+        if gave_up is not None:
+            over = np.zeros(running.size, dtype=bool)
+            if distance is not None:
+                over |= f["max_xt"] + (0.0 if together is None else finished_rms[together]) > ceiling
+            if smoothness_bounded:
+                over |= (f["max_dv"] > dv_ceiling) | (f["peak_j"] > jerk_ceiling)
+            over &= running
+            if together is not None:
+                hopeless[together[over]] = True
+                over = running & hopeless[together]
+            gave_up[index[over]] = True
+            running &= ~over
         f["steps"] += running
         np.copyto(f["end_t"], t_s, where=running)
         np.copyto(f["rest_x"], plant.x_m, where=running)
@@ -521,7 +533,7 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
                 predictor.take(rows)
             plant.take(rows)
             limits = limits.take(rows)
-            ceiling = ceiling[rows]
+            ceiling, dv_ceiling, jerk_ceiling = ceiling[rows], dv_ceiling[rows], jerk_ceiling[rows]
             if together is not None:
                 together = together[rows]
             if last_step is not None:

@@ -4,6 +4,7 @@ cannot be a finalist, and never before."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -81,3 +82,40 @@ def test_a_finished_runs_rms_counts_toward_the_bound() -> None:
     _, counted_not = both(60.0, math.inf, long_ceiling_m=ceiling, n=1)
     assert counted_not.gave_up is not None and not counted_not.gave_up.any()
     np.testing.assert_array_equal(counted_not.steps, alone.steps)
+
+
+def test_a_dv_or_jerk_bound_stops_a_candidate_the_step_it_is_passed_and_no_other() -> None:
+    """A jerk bound between the candidates' peak jerks: those above it stop (on every run of their
+    id) the step their jerk passes it, with the figures they had then; those below run as without
+    it. The same for a dv bound."""
+    alone = run_batches([run(SHORT, 60.0, math.inf), run(LONG, 60.0, math.inf)])
+    assert all(result.arrived.all() for result in alone)
+    jerk = np.maximum(alone[0].peak_jerk_mps3, alone[1].peak_jerk_mps3)
+    assert len(set(jerk.round(6))) == N  # three different peaks
+    for figure, field_name, bound_name in (
+            (jerk, "peak_jerk_mps3", "give_up_jerk_above_mps3"),
+            (np.maximum(alone[0].max_dv_per_step_mps, alone[1].max_dv_per_step_mps), "max_dv_per_step_mps",
+             "give_up_dv_above_mps")):
+        if len(set(figure.round(9))) < 2:
+            continue  # every candidate at the same dv (the acceleration limit's): nothing to split
+        bound = float(np.sort(figure)[1] - 1e-9)  # below the two highest, above the lowest
+        bounded = run_batches([dataclasses.replace(run(SHORT, 60.0, math.inf), **{bound_name: bound}),
+                               dataclasses.replace(run(LONG, 60.0, math.inf), **{bound_name: bound})])
+        above = figure > bound
+        assert above.sum() == 2
+        for result, free in zip(bounded, alone, strict=True):
+            assert result.gave_up is not None
+            assert not result.gave_up[~above].any()
+            np.testing.assert_array_equal(result.steps[~above], free.steps[~above])
+            # A run of a stopped id had either arrived before (as without the bound) or stops with it.
+            finished_before = result.arrived & above
+            np.testing.assert_array_equal(result.steps[finished_before], free.steps[finished_before])
+            stopped = result.gave_up & above
+            assert (result.steps[stopped] < free.steps[stopped]).all()
+            assert (finished_before | stopped)[above].all()
+        assert bounded[0].gave_up is not None and bounded[1].gave_up is not None
+        assert (bounded[0].gave_up | bounded[1].gave_up)[above].all()
+        # Each stopped candidate's figure passed the bound on the run where it was first passed, there only.
+        worst = np.maximum(getattr(bounded[0], field_name), getattr(bounded[1], field_name))
+        assert (worst[above] > bound).all()
+        np.testing.assert_array_equal(worst[~above], figure[~above])

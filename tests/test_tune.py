@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -10,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from service.cli import main
@@ -107,6 +109,13 @@ def test_stopping_hopeless_candidates_early_changes_no_finalist_and_no_choice(tm
         results[sample] = (result, stage1, top)
     pruned, full = results[100], results[10**9]
     assert pruned[0].ruled_out_early >= 10  # the bound did stop candidates
+    # Some stopped on their jerk alone: their cross-track was within the finalists' last bound (the
+    # 6th best objective within the bounds, below every round's), their jerk past the current's worst.
+    jerk_bound = pruned[0].current["figures"]["peak_jerk_mps3"]
+    stage1 = pruned[1]
+    finished = stage1.feasible(math.inf, jerk_bound + 1e-9) & ~stage1.ruled_out
+    last_bound = np.sort(stage1.objective_m[finished])[5]
+    assert (stage1.ruled_out & (stage1.xt_max_m < last_bound) & (stage1.jerk_mps3 > jerk_bound + 1e-9)).any()
     assert full[0].ruled_out_early == 0
     assert pruned[2].tolist() == full[2].tolist()  # the same finalists
     assert pruned[0].chosen == full[0].chosen
