@@ -296,7 +296,9 @@ def run_batch(run: BatchRun, record: bool = False,
 
 
 #: Once fewer than this fraction of the candidates still run, the arrays drop the ones that ended.
-_COMPACT_BELOW = 0.6
+#: In the tune search (candidates stop in droves there) 0.6 left a fifth of its row-steps on rows that
+#: had ended; 0.8 took 6-9 % off its CPU time in two interleaved pairs of runs, 0.9 was slower again.
+_COMPACT_BELOW = 0.8
 _FIGURES = ("steps", "end_t", "max_dv", "max_dw", "peak_a", "peak_aa", "peak_j", "sum_sq", "max_xt", "rest_x",
             "rest_y")
 
