@@ -239,9 +239,10 @@ class BatchRun:
     #: The actuator lag the tracker predicts the pose over; None: the tracker's default
     #: (:func:`service.tracking.tracker.predictor_lag_of`), 0: none.
     predictor_lag_s: float | None = None
-    #: A candidate whose cross-track error against the path exceeds this stops there, marked
-    #: ``gave_up`` with its figures so far: a search that knows no such candidate can win spares
-    #: the rest of its run.
+    #: A candidate whose cross-track error against the path, plus a floor under the RMS its run will
+    #: end with (its squares so far over the most steps it can have), exceeds this stops there, marked
+    #: ``gave_up`` with its figures so far: a search that knows no such candidate can win spares the
+    #: rest of its run.
     give_up_above_m: float = math.inf
     #: A candidate whose largest per-step change of the speed command (m/s), or whose peak jerk of it
     #: (m/s^3), exceeds this stops there too, marked ``gave_up``: these figures only grow as a run
@@ -250,9 +251,10 @@ class BatchRun:
     give_up_jerk_above_mps3: float = math.inf
     #: Per candidate, who gives up with it: candidates of the same id (in any run of one lock step,
     #: :func:`run_batches`) give up together, the first time one of them does: once one's cross-track
-    #: max plus the worst cross-track RMS of the id's runs finished so far (where the ceiling is finite)
-    #: is above its ceiling (a search's objective of max + RMS is at least that), once one's dv or jerk
-    #: is above its bound, or once one fails or times out (the id cannot have every run arrive).
+    #: max plus its RMS floor or the worst cross-track RMS of the id's runs finished so far (where the
+    #: ceiling is finite) is above its ceiling (a search's objective of max + RMS is at least that),
+    #: once one's dv or jerk is above its bound, or once one fails or times out (the id cannot have
+    #: every run arrive).
     give_up_together: IntArray | None = None
 
 
@@ -476,7 +478,11 @@ def _run_batch(runs: BatchRun | Sequence[BatchRun], record: bool, on_progress: C
         if gave_up is not None:
             over = np.zeros(running.size, dtype=bool)
             if distance is not None:
-                over |= f["max_xt"] + (0.0 if together is None else finished_rms[together]) > ceiling
+                # A floor under the run's own final RMS: its squares so far over the most steps it can have.
+                rms_floor = np.sqrt(f["sum_sq"] / (n_steps + 1 if last_step is None else last_step + 1))
+                if together is not None:
+                    rms_floor = np.maximum(rms_floor, finished_rms[together])
+                over |= f["max_xt"] + rms_floor > ceiling
             if smoothness_bounded:
                 over |= (f["max_dv"] > dv_ceiling) | (f["peak_j"] > jerk_ceiling)
             over &= running

@@ -62,15 +62,23 @@ def test_a_run_that_times_out_stops_its_id_on_every_run() -> None:
     assert (long_.steps <= 202).all() and (alone.steps > 1000).all()
 
 
+def own_rms_floor(result: BatchResult, duration_s: float) -> float:
+    """The floor the batch puts under a run's final RMS: its squares over the most steps it can have."""
+    return float(result.path_cross_track_rms_m[0] * math.sqrt(result.steps[0] / (duration_s / 0.01 + 1)))
+
+
 def test_a_finished_runs_rms_counts_toward_the_bound() -> None:
-    """A ceiling on the long path between the candidate's cross-track max there and that max plus
-    half the short path's RMS: alone (or beside a short run whose RMS does not count) it never stops;
-    once its short run arrives, max + RMS is above the ceiling and the long run stops."""
+    """A ceiling on the long path between the candidate's cross-track max there plus the floor of its
+    own RMS and that max plus the short path's RMS: alone (or beside a short run whose RMS does not
+    count) it never stops; once its short run arrives, max + RMS is above the ceiling and the long
+    run stops."""
     alone = run_batches([run(LONG, 60.0, math.inf, 1)])[0]
     short_alone = run_batches([run(SHORT, 60.0, math.inf, 1)])[0]
     assert short_alone.arrived.all() and alone.arrived.all()
     assert short_alone.steps[0] < alone.steps[0]  # the short run ends first
-    ceiling = float(alone.path_cross_track_max_m[0] + 0.5 * short_alone.path_cross_track_rms_m[0])
+    own_floor, short_rms = own_rms_floor(alone, 60.0), float(short_alone.path_cross_track_rms_m[0])
+    assert own_floor < short_rms
+    ceiling = float(alone.path_cross_track_max_m[0]) + 0.5 * (own_floor + short_rms)
     # The same ceiling on both: the short path's max is below it too (nothing stops on a max alone) ...
     assert short_alone.path_cross_track_max_m[0] < ceiling
     short, long_ = both(60.0, ceiling, n=1)
@@ -82,6 +90,20 @@ def test_a_finished_runs_rms_counts_toward_the_bound() -> None:
     _, counted_not = both(60.0, math.inf, long_ceiling_m=ceiling, n=1)
     assert counted_not.gave_up is not None and not counted_not.gave_up.any()
     np.testing.assert_array_equal(counted_not.steps, alone.steps)
+
+
+def test_a_runs_own_squares_so_far_count_toward_the_bound() -> None:
+    """The RMS a run will end with is at least its squares so far over the most steps it can have: a
+    ceiling between the run's cross-track max and that max plus the floor at its end stops it
+    before its end, with nothing else to count; a ceiling just above max + floor never does."""
+    alone = run_batches([run(LONG, 60.0, math.inf, 1)])[0]
+    top = float(alone.path_cross_track_max_m[0])
+    floor = own_rms_floor(alone, 60.0)
+    stopped = run_batches([run(LONG, 60.0, top + 0.5 * floor, 1)])[0]
+    assert stopped.gave_up is not None and stopped.gave_up[0] and stopped.steps[0] < alone.steps[0]
+    free = run_batches([run(LONG, 60.0, top + floor + 1e-9, 1)])[0]
+    assert free.gave_up is not None and not free.gave_up[0]
+    np.testing.assert_array_equal(free.steps, alone.steps)
 
 
 def test_a_dv_or_jerk_bound_stops_a_candidate_the_step_it_is_passed_and_no_other() -> None:
