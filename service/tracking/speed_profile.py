@@ -397,15 +397,23 @@ def corner_piece(turn_rad: float, room_m: float, limits: ProfileLimits) -> Plann
         mid = 0.5 * (lo + hi)
         kappa = math.exp(mid)
         T, deviation = corner_fit_of(turn_rad, kappa, transition_length_m(kappa, corner_speed_mps(kappa, limits),
-                                                                           limits), 200)
+                                                                           limits), corner_samples(turn_rad, kappa))
         if deviation <= limits.corner_tolerance_m and room_m >= T:
             hi = mid
         else:
             lo = mid
     kappa = math.exp(hi)
-    samples = max(200, int(abs(turn_rad) / kappa / 0.005) + 1)
-    T, _, speed, (xs, ys, thetas, kappas, ds) = fit(kappa, min(samples, 5000))
+    T, _, speed, (xs, ys, thetas, kappas, ds) = fit(kappa, corner_samples(turn_rad, kappa))
     return kappa, T, speed, xs, ys, thetas, kappas, ds
+
+
+def corner_samples(turn_rad: float, kappa_peak: float) -> int:
+    """How many steps a corner's curve is sampled in: every 5 mm of its arc, at least 200, at most 5000.
+    The bisection of :func:`corner_piece` fits each candidate in as many as its final curve has: a small
+    turn's start ``T`` moves by its sampling (it is the outgoing leg's crossing of the incoming one, at a
+    shallow angle), and a curve fitted in 200 steps began up to 5 mm before the room it was given when
+    drawn in 800: two such corners on a leg then overlapped, and a path with 1-degree kinks was refused."""
+    return min(max(200, int(abs(turn_rad) / kappa_peak / 0.005) + 1), 5000)
 
 
 def wide_corner_piece(turn_rad: float, kappa_peak: float, room_m: float,

@@ -145,3 +145,26 @@ def test_an_overlap_within_a_micrometre_is_rounding_and_accepted() -> None:
     refuse_overlapping_corners(polyline, turns, [1.0, leg_m - 1.0 + 0.5e-6], 1, limits)
     with pytest.raises(ValueError, match=r"is 2\.00 m long"):
         refuse_overlapping_corners(polyline, turns, [1.0, leg_m - 1.0 + 2e-6], 1, limits)
+
+
+def test_a_corner_curve_starts_within_the_room_it_was_given() -> None:
+    """The bisection judges each candidate curve sampled as finely as the one it returns: a small
+    turn's start moved by up to 5 mm between 200 samples and the final 800, past its room."""
+    from service.tracking.speed_profile import corner_piece
+
+    for degrees in (0.3, 1.0, 3.0, 10.0, 45.0, 90.0, 135.0):
+        for room_m in (0.5, 1.998, 4.0):
+            _, start_m, *_ = corner_piece(math.radians(degrees), room_m, profile(SKID, 0.04))
+            assert start_m <= room_m, (degrees, room_m, start_m)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_path_with_small_kinks_is_planned_not_refused(seed: int) -> None:
+    """Surveyed or recorded waypoints along a line kink by a degree or less; two such corners on a
+    4 m leg were refused as overlapping ("lengthen the leg by 0.01 m", which could not help)."""
+    rng = np.random.default_rng(seed)
+    lane_shift = [(0.0, 0.0), (10.0, 0.0), (14.0, 0.07), (24.0, 0.07)]
+    noisy = [(4.0 * i, float(rng.normal(0.0, 0.02))) for i in range(12)]
+    for points in (lane_shift, noisy):
+        path = PlannedWaypointPath(points, 1.0, 0.5, profile(SKID, 0.04))
+        assert largest_jump_m(path) < 1e-3, points
