@@ -457,7 +457,7 @@ def smoothed_pieces(polyline: Polyline, limits: ProfileLimits) -> list[PathPiece
         wide = wide_corner_piece(turns[index], corner[0], room, limits)
         if wide is not None:
             corners[index], tangents[index] = wide, wide[1]
-    for leg in range(1, n_legs - 1):
+    for leg in range(n_legs):
         refuse_overlapping_corners(polyline, turns, tangents, leg, limits)
     pieces: list[PathPiece] = []
     s = 0.0
@@ -487,21 +487,37 @@ def smoothed_pieces(polyline: Polyline, limits: ProfileLimits) -> list[PathPiece
 
 def refuse_overlapping_corners(polyline: Polyline, turns: Sequence[float], tangents: Sequence[float], leg: int,
                                limits: ProfileLimits) -> None:
-    """Raise ValueError where the curves of the two corners at the ends of inner leg ``leg`` need more
-    of it than it has. Only a rover with a turning radius gets here (a corner's curve otherwise
-    shrinks into its half of the leg): at its tightest turn the second curve would begin behind
-    the end of the first, and the planned posture would jump back along the leg by the overlap."""
-    need_m, length_m = tangents[leg - 1] + tangents[leg], polyline.lengths_m[leg]
-    if need_m <= length_m + 1e-6:
+    """Raise ValueError where the curves of the corners at the ends of leg ``leg`` need more of it
+    than it has. On an inner leg only a rover with a turning radius gets here (a corner's curve
+    otherwise shrinks into its half of the leg): at its tightest turn the second curve would begin
+    behind the end of the first, and the planned posture would jump back along the leg by the
+    overlap. On the first or the last leg the one corner's curve would begin before the path's start
+    (or end past its end), the plan starting away from the rover: a car's sharp corner on a short end
+    leg, or a turn straight back along the leg it came on (no curve ends on such an outgoing leg: the
+    fit's start is some 1e13 m off, or NaN, and the daemon took the path for finished at once)."""
+    before_m = tangents[leg - 1] if leg > 0 else 0.0
+    after_m = tangents[leg] if leg < len(tangents) else 0.0
+    need_m, length_m = before_m + after_m, polyline.lengths_m[leg]
+    if need_m <= length_m + 1e-6:  # also False for a NaN fit: refused
         return
     (ax, ay), (bx, by) = polyline.points[leg], polyline.points[leg + 1]
+    ends = [(turns[leg - 1], ax, ay)] if leg > 0 else []
+    ends += [(turns[leg], bx, by)] if leg < len(turns) else []
+    for turn, x, y in ends:
+        if abs(turn) >= math.pi - 1e-6:
+            raise ValueError(
+                f"the path turns straight back at ({x:.2f}, {y:.2f}) m ({math.degrees(turn):+.0f} deg): no corner "
+                "curve ends on the line it came along; offset the way back (two corners) or use profile 'paper'")
     tightest = (f"this rover's tightest planned turn (radius {1.0 / limits.max_curvature_radpm:.2f} m, from "
                 "rover.min_turn_radius_m)" if math.isfinite(limits.max_curvature_radpm) else "the sharpest curve "
                 "this rover's limits allow")
+    turns_named = " and ".join(f"{math.degrees(turn):+.0f}" for turn, _, _ in ends)
+    which = "the turns at its ends" if len(ends) == 2 else ("the turn at its start" if leg > 0 else
+                                                            "the turn at its end")
     raise ValueError(
-        f"the leg from ({ax:.2f}, {ay:.2f}) to ({bx:.2f}, {by:.2f}) m is {length_m:.2f} m long, but the turns at its "
-        f"ends ({math.degrees(turns[leg - 1]):+.0f} and {math.degrees(turns[leg]):+.0f} deg) need {need_m:.2f} m of "
-        f"it at {tightest}: lengthen the leg by {need_m - length_m:.2f} m or soften a turn")
+        f"the leg from ({ax:.2f}, {ay:.2f}) to ({bx:.2f}, {by:.2f}) m is {length_m:.2f} m long, but {which} "
+        f"({turns_named} deg) {'need' if len(ends) == 2 else 'needs'} {need_m:.2f} m of it at {tightest}: lengthen the "
+        f"leg by {need_m - length_m:.2f} m or soften a turn")
 
 
 # --- 2. the desired speed -----------------------------------------------------------------------

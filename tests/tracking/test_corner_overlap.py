@@ -168,3 +168,51 @@ def test_a_path_with_small_kinks_is_planned_not_refused(seed: int) -> None:
     for points in (lane_shift, noisy):
         path = PlannedWaypointPath(points, 1.0, 0.5, profile(SKID, 0.04))
         assert largest_jump_m(path) < 1e-3, points
+
+
+def starts_at_m(path: PlannedWaypointPath, point: tuple[float, float]) -> float:
+    """How far the plan's first posture is from ``point`` (the polyline's start)."""
+    return math.dist(path.pieces[0].pose_at(0.0)[:2], point)
+
+
+@pytest.mark.parametrize("rover", [SKID, CAR], ids=["skid", "car"])
+def test_a_path_that_turns_straight_back_is_refused_naming_the_point(rover: RoverLimits) -> None:
+    """Out and back along the same line: no corner curve ends on the leg it came along. The fit's
+    start was some 1e13 m behind the path's (or NaN), and the daemon took the path for finished."""
+    for points, where in (([(0.0, 0.0), (5.0, 0.0), (0.0, 0.0)], "(5.00, 0.00)"),
+                          ([(0.0, 0.0), (6.0, 0.0), (6.0, 6.0), (6.0, 1.0), (12.0, 1.0)], "(6.00, 6.00)")):
+        with pytest.raises(ValueError, match=re.escape(f"the path turns straight back at {where} m (-180 deg)")):
+            PlannedWaypointPath(points, 1.0, 0.5, profile(rover))
+
+
+def test_a_car_corner_that_needs_more_than_an_end_leg_is_refused_naming_it() -> None:
+    """A car's 170-degree turn 5 m from the start: its curve began 13 m before the corner, 8 m behind
+    the path's start, and the plan started there. Refused with the leg and what it needs."""
+    a = math.radians(170.0)
+    short = [(0.0, 0.0), (5.0, 0.0), (5.0 + 20.0 * math.cos(a), 20.0 * math.sin(a))]
+    with pytest.raises(ValueError) as info:
+        PlannedWaypointPath(short, 1.0, 0.5, profile(CAR))
+    message = str(info.value)
+    assert "the leg from (0.00, 0.00) to (5.00, 0.00) m is 5.00 m long, but the turn at its end (+170 deg) needs" \
+        in message
+    found = re.search(r"needs ([0-9.]+) m of it", message)
+    assert found and 10.0 < float(found.group(1)) < 16.0, message
+    reversed_short = list(reversed(short))  # the same corner 5 m before the end
+    with pytest.raises(ValueError, match=r"to \(0\.00, 0\.00\) m is 5\.00 m long, but the turn at its start"):
+        PlannedWaypointPath(reversed_short, 1.0, 0.5, profile(CAR))
+    long_enough = [(-12.0, 0.0), *short[1:]]
+    fits = PlannedWaypointPath(long_enough, 1.0, 0.5, profile(CAR))
+    assert starts_at_m(fits, (-12.0, 0.0)) < 1e-6 and largest_jump_m(fits) < 1e-3
+
+
+def test_the_daemon_refuses_an_out_and_back_path_before_any_device_is_touched(tmp_path: Path) -> None:
+    from service.wiring import preflight
+    from tests.daemon_harness import merge, straight_config
+
+    data = merge(straight_config(), {"control": {"path": {"kind": "waypoints", "points": [[0, 0], [3, 0], [0, 0]],
+                                                          "profile": "planned"}}})
+    config = parse_model(DaemonConfig, data, "rover.yaml")
+    with pytest.raises(ConfigError, match=r"^rover\.yaml: control\.path: the path turns straight back at \(3\.00, 0"):
+        preflight(config, tmp_path, "rover.yaml")
+    paper = merge(data, {"control": {"path": {"profile": "paper"}}})
+    assert preflight(parse_model(DaemonConfig, paper, "rover.yaml"), tmp_path, "rover.yaml") is not None
