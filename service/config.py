@@ -413,6 +413,21 @@ YAML_MAX_ALIAS_EXPANSION = 10_000
 CONFIG_FILE_MAX_BYTES = 1024 * 1024
 
 
+class _NamingLoader(yaml.SafeLoader):
+    """The safe loader, a value it cannot construct raised as a YAML error at the node's line: a date
+    that does not exist (``2024-13-01``), an integer of more than 4300 digits, ``!!int abc`` are a
+    plain ``ValueError`` in PyYAML. Used only to say where, once a load failed so (it costs a
+    try per node: a quarter more on a 4 MB waypoint file)."""
+
+    def construct_object(self, node: yaml.Node, deep: bool = False) -> Any:
+        try:
+            return super().construct_object(node, deep)
+        except (ValueError, OverflowError) as exc:
+            text = node.value if isinstance(node.value, str) else node.tag
+            shown = text if len(text) <= 40 else text[:40] + "..."
+            raise yaml.constructor.ConstructorError(None, None, f"{shown!r}: {exc}", node.start_mark) from None
+
+
 class _BoundedAliasLoader(yaml.SafeLoader):
     """The safe loader, refusing a document whose aliases expand it by more than the bound."""
 
@@ -451,9 +466,13 @@ def parse_yaml_text(text: str, source: str) -> Any:
     """YAML, safely: libyaml where the text cannot hold an alias (fast for big waypoint
     files), the bounded pure-Python loader otherwise. Raises :class:`ConfigError`."""
     try:
-        if _may_have_anchors(text):
-            return yaml.load(text, Loader=_BoundedAliasLoader)
-        return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+        try:
+            if _may_have_anchors(text):
+                return yaml.load(text, Loader=_BoundedAliasLoader)
+            return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+        except (ValueError, OverflowError) as exc:  # a scalar's own error: load again to say where
+            yaml.load(text, Loader=_NamingLoader)
+            raise yaml.YAMLError(str(exc)) from None  # not found again: said without a line
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""

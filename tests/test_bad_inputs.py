@@ -110,6 +110,29 @@ def test_a_bad_expression_is_refused_at_load_by_run_check_and_scenario(tmp_path:
     _assert_one_line(_neurotrack("check", str(config)), "rover.yaml", "control.path", words)
 
 
+#: (what, YAML text, words): values YAML itself cannot make (a date that does not exist, an integer of more
+#: than Python's 4300 digits, a tag on the wrong text) were a ValueError: exit 4, a traceback.
+UNCONSTRUCTABLE = [
+    ("date", "name: 2024-31-12\n", ["line 1, column 7", "'2024-31-12': month must be in 1..12"]),
+    ("digits", "control: {rate_hz: 1" + "0" * 5000 + "}\n", ["line 1, column 20", "'10000", "5001 digits"]),
+    ("tag", "control: {rate_hz: !!float fast}\n", ["line 1, column 20", "'fast'"]),
+    ("anchored", "control: &c {rate_hz: 2024-02-30}\n", ["line 1, column 23", "day is out of range"]),
+]
+
+
+@pytest.mark.parametrize(("what", "text", "words"), UNCONSTRUCTABLE, ids=[u[0] for u in UNCONSTRUCTABLE])
+def test_a_value_yaml_cannot_construct_is_one_line_naming_file_and_line(tmp_path: Path, what: str, text: str,
+                                                                       words: list[str]) -> None:
+    config = tmp_path / "rover.yaml"
+    config.write_text(text)
+    _assert_one_line(_neurotrack("check", str(config)), "rover.yaml", "not valid YAML", *words)
+    waypoints = tmp_path / "path.yaml"
+    waypoints.write_text("frame: local_ned\npoints: [[0, 0], [4, 0]]\nsurveyed: 2024-02-30\n")
+    config.write_text(f"control: {{path: {{kind: waypoints, file: '{waypoints}'}}}}\n")
+    _assert_one_line(_neurotrack("check", str(config)), "rover.yaml", "control.path", "path.yaml", "line 3",
+                     "day is out of range")
+
+
 def test_run_refuses_before_any_device_is_opened(tmp_path: Path) -> None:
     # A missing DBC with the simulator on, duplicate node ids: exit 2, one line, nothing opened
     # (the CAN interface named here does not exist: opening it would be exit 3).
