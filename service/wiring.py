@@ -80,6 +80,10 @@ def needs_can(config: DaemonConfig) -> bool:
     return config.pose_source.kind == "wheel_odometry" or config.actuator.kind == "odrive"
 
 
+def needs_mavlink(config: DaemonConfig) -> bool:
+    return "mavlink" in (config.pose_source.kind, config.actuator.kind)
+
+
 def _first_line(text: str, limit: int = 240) -> str:
     line = text.strip().splitlines()[0] if text.strip() else text
     line = line.encode("ascii", "backslashreplace").decode("ascii")  # a garbage file's bytes, shown as escapes
@@ -100,6 +104,13 @@ def preflight(config: DaemonConfig, base_dir: Path, source: str) -> Reference | 
             raise ConfigError(f"{source}: control.path: {exc}") from None
         except (ValueError, ArithmeticError) as exc:  # the path's own checks, an expression refused
             raise ConfigError(f"{source}: control.path: {_first_line(str(exc))}") from None
+    if needs_mavlink(config):
+        from drivers.mavlink.endpoints import parse_endpoint
+
+        try:
+            parse_endpoint(config.mavlink.endpoint)
+        except ValueError as exc:  # else the link's constructor raised it, after the recorder opened: exit 4
+            raise ConfigError(f"{source}: mavlink.endpoint: {_first_line(str(exc))}") from None
     if needs_can(config):
         from drivers.interfaces import DriverInitError
         from drivers.odrive.codec import CanSimpleCodec
@@ -116,14 +127,13 @@ def assemble(config: DaemonConfig, base_dir: Path, tap: RawTap | None = None, *,
     """The links and roles the config asks for. ``reference`` is the one :func:`preflight`
     built (built here when not given)."""
     links: dict[str, Link] = {}
-    needs_mavlink = "mavlink" in (config.pose_source.kind, config.actuator.kind)
     if needs_can(config):
         links["can"] = _odrive_link(config, base_dir, tap)
-    if needs_mavlink:
+    if needs_mavlink(config):
         links["mavlink"] = _mavlink_link(config, base_dir, tap)
 
     mavlink_link: MavlinkLink | None = None
-    if needs_mavlink:
+    if needs_mavlink(config):
         from drivers.mavlink import MavlinkLink
 
         link = links["mavlink"]

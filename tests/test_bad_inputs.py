@@ -150,6 +150,24 @@ def test_run_refuses_before_any_device_is_opened(tmp_path: Path) -> None:
     assert result.stderr.isascii()
 
 
+@pytest.mark.parametrize(("endpoint", "words"), [
+    ("udpin:14550", "expected udpin:HOST:PORT"),
+    ("udpin:0.0.0.0:99999", "port 99999 outside 0..65535"),
+    ("autopilot", "expected one of udpin:HOST:PORT"),
+    ("/dev/ttyACM0:115201", "baud rate 115201 not supported"),
+])
+def test_a_bad_mavlink_endpoint_is_refused_by_check_and_run(tmp_path: Path, endpoint: str, words: str) -> None:
+    """The endpoint was parsed only by the link's constructor, after the recorder had opened: check said ok and
+    run exited 4 with a traceback."""
+    config = tmp_path / "rover.yaml"
+    config.write_text("pose_source: {kind: mavlink}\nactuator: {kind: mavlink}\ncontrol: {path: {kind: mission}}\n"
+                      f"mavlink: {{endpoint: '{endpoint}'}}\nrecorder: {{directory: '{tmp_path / 'logs'}'}}\n"
+                      "live: {enabled: false}\n")
+    _assert_one_line(_neurotrack("check", str(config)), "rover.yaml", "mavlink.endpoint", words)
+    _assert_one_line(_neurotrack("run", "--config", str(config)), "rover.yaml", "mavlink.endpoint", words)
+    assert not (tmp_path / "logs").exists()  # refused before the recorder opened
+
+
 def test_sim_refuses_a_missing_dbc_in_one_line() -> None:
     _assert_one_line(_neurotrack("sim", "--dbc", "/nonexistent/odrive.dbc"), "--dbc", "not found")
 
