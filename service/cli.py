@@ -418,6 +418,12 @@ def cmd_mavlink_setup_signing(args: argparse.Namespace) -> int:
     config, base_dir, _ = load_daemon_config(args.config)
     mav = config.mavlink
     endpoint = args.endpoint or mav.endpoint
+    from drivers.mavlink.endpoints import parse_endpoint
+
+    try:
+        parse_endpoint(endpoint)
+    except ValueError as exc:
+        raise ConfigError(f"{'--endpoint' if args.endpoint else f'{args.config}: mavlink.endpoint'}: {exc}") from None
     key_name = str(args.key) if args.key else mav.signing_key_file
     ids = {"source_system": mav.source_system, "source_component": mav.source_component,
            "target_system": mav.target_system, "target_component": mav.target_component or 1,

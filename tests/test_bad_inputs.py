@@ -168,6 +168,18 @@ def test_a_bad_mavlink_endpoint_is_refused_by_check_and_run(tmp_path: Path, endp
     assert not (tmp_path / "logs").exists()  # refused before the recorder opened
 
 
+def test_setup_signing_refuses_a_bad_endpoint_in_one_line(tmp_path: Path) -> None:
+    key = tmp_path / "mavlink.key"
+    key.write_text("ab" * 32 + "\n")
+    key.chmod(0o600)
+    config = tmp_path / "rover.yaml"
+    config.write_text("mavlink: {endpoint: 'tcp:5760'}\n")
+    _assert_one_line(_neurotrack("mavlink", "setup-signing", "--config", str(config), "--key", str(key)),
+                     "rover.yaml: mavlink.endpoint", "expected tcp:HOST:PORT")
+    _assert_one_line(_neurotrack("mavlink", "setup-signing", "--config", str(config), "--key", str(key),
+                                 "--endpoint", "udpin:0.0.0.0:70000"), "--endpoint", "port 70000 outside")
+
+
 def test_sim_refuses_a_missing_dbc_in_one_line() -> None:
     _assert_one_line(_neurotrack("sim", "--dbc", "/nonexistent/odrive.dbc"), "--dbc", "not found")
 
