@@ -82,6 +82,7 @@ bench: setup
 	$(VPY) bench/bench_tracker.py
 	$(VPY) bench/bench_recorder.py
 	$(VPY) bench/bench_daemon.py
+	$(VPY) bench/bench_small_board.py --in-vm  # the VM of make vcan (make vm-setup): about 5 minutes
 	$(VPY) bench/bench_paths.py
 	$(VPY) bench/bench_live.py
 	$(VPY) bench/bench_review.py  # writes and reviews a 1 GB log: about 20 minutes
