@@ -327,8 +327,9 @@ class TuneResult:
     elapsed_s: float
     stage1: dict[str, list[float]] = field(default_factory=dict)
     #: Of the candidates evaluated, those stopped part-way once they could not be finalists: a
-    #: cross-track max (plus the worst RMS of their runs already finished) above the 48th best of
-    #: those run in full before them, a dv or jerk past the bounds, or a run that failed or timed out.
+    #: cross-track max (plus a floor under their RMS: the run's squares so far, or the worst RMS of
+    #: their runs already finished) above the 48th best of those run in full before them, a dv or
+    #: jerk past the bounds, or a run that failed or timed out.
     ruled_out_early: int = 0
 
 
@@ -565,7 +566,7 @@ def print_report(result: TuneResult, profile: str) -> None:
           f"({', '.join(result.paths)}); finalists checked on {result.checked}")
     if result.ruled_out_early:
         print(f"  ({result.ruled_out_early} of them stopped part-way once they could not be finalists: cross-track "
-              f"max + a finished run's RMS already worse than the {STAGE2_CANDIDATES}th best, dv or jerk already "
+              f"max + a floor under the RMS already worse than the {STAGE2_CANDIDATES}th best, dv or jerk already "
               "past the bounds, or a run that failed or timed out)")
     print(f"simulated {result.candidate_steps / 1e6:.1f} M candidate-steps in {result.elapsed_s:.1f} s")
     if result.stopped_early:
