@@ -30,6 +30,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -111,25 +112,39 @@ def inside(seconds: float) -> dict[str, Any]:
         cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     daemon = subprocess.Popen([sys.executable, "-m", "service.cli", "run", "--config", str(config)], cwd=REPO,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # The daemon's output, read on a thread (so that it never blocks on a full pipe): its log line
+    # "state arming -> tracking" says when the window can begin.
+    lines: list[str] = []
+    tracking = threading.Event()
+
+    def read_output() -> None:
+        assert daemon.stdout is not None
+        for line in daemon.stdout:
+            lines.append(line)
+            if "-> tracking" in line:
+                tracking.set()
+
+    reader = threading.Thread(target=read_output, daemon=True)
+    reader.start()
     samples: list[tuple[float, float]] = []  # (monotonic s, daemon CPU s)
     try:
-        # Start-up in the guest takes tens of seconds: sample the CPU throughout, and take the window
-        # from the log afterwards (from 2 s after tracking began).
-        deadline = time.monotonic() + 180.0 + seconds
-        tracking_at: float | None = None
-        while time.monotonic() < deadline and daemon.poll() is None:
+        # Start-up in the guest takes tens of seconds; the window is taken from the log afterwards
+        # (from 2 s after tracking began), the CPU from the samples within it.
+        deadline = time.monotonic() + 180.0
+        while not tracking.wait(0.5) and daemon.poll() is None and time.monotonic() < deadline:
+            pass
+        end = time.monotonic() + 4.0 + seconds  # the window ends 2 s + seconds after tracking began
+        while tracking.is_set() and daemon.poll() is None and time.monotonic() < end:
             samples.append((time.monotonic(), pid_cpu_s(daemon.pid)))
-            if tracking_at is None and any(directory.glob("logs/*.mcap")):
-                tracking_at = _tracking_began(directory)
-            if tracking_at is not None and time.monotonic() > tracking_at + 2.0 + seconds:
-                break
-            time.sleep(0.5)
+            time.sleep(0.25)
     finally:
         for process in (daemon, sim):
             if process.poll() is None:
                 process.send_signal(signal.SIGTERM)
-        output, _ = daemon.communicate(timeout=120)
+        daemon.wait(timeout=120)
         sim.wait(timeout=60)
+        reader.join(timeout=10)
+    output = "".join(lines)
     log = read_log(directory)
     state = next((s for s in log.get("/state", []) if s.get("to_state") == "tracking"), None)
     if state is None:
@@ -149,14 +164,6 @@ def inside(seconds: float) -> dict[str, Any]:
             "lag_p99_ms": percentile(lags_ms, 0.99), "lag_max_ms": max(lags_ms, default=math.nan),
             "cycles_per_s": len(steps) / seconds, "cpu_fraction": cpu,
             "left_tracking": [f"{s['to_state']}: {s.get('reason', '')}" for s in ended]}
-
-
-def _tracking_began(directory: Path) -> float | None:
-    try:
-        states = read_log(directory).get("/state", [])
-    except Exception:  # a file still being written: try again at the next sample
-        return None
-    return next((s["t_monotonic_s"] for s in states if s.get("to_state") == "tracking"), None)
 
 
 def print_figures(figures: dict[str, Any], slower: float | None) -> None:
