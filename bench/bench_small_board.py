@@ -15,7 +15,10 @@ KVM: emulated CPUs, Python several times slower than on this host, a stand-in fo
 and runs itself there; it first times a fixed pure-Python workload on the host and again in the
 guest, and prints how much slower the guest is. Without it, it needs a ``vcan0`` here.
 
-    python bench/bench_small_board.py --in-vm [--seconds 20]
+    python bench/bench_small_board.py --in-vm [--seconds 20] | cat
+
+(Through a pipe, as ``make vcan`` runs the suite: redirected straight into a file, the guest's
+console output was written over itself.)
 """
 
 from __future__ import annotations
@@ -40,10 +43,9 @@ import yaml
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from bench.bench_daemon import circle_path, percentile  # noqa: E402
+from bench.bench_daemon import circle_path, percentile, pid_cpu_s  # noqa: E402
 
 CHANNEL = "vcan0"
-CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
 def python_workload_s() -> float:
@@ -78,11 +80,6 @@ def daemon_config(directory: Path) -> Path:
     path = directory / "small-board.yaml"
     path.write_text(yaml.safe_dump(config))
     return path
-
-
-def pid_cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime, stime
 
 
 def read_log(directory: Path) -> dict[str, list[dict[str, Any]]]:
@@ -167,7 +164,7 @@ def inside(seconds: float) -> dict[str, Any]:
 
 
 def print_figures(figures: dict[str, Any], slower: float | None) -> None:
-    """The figures, in lines short enough for the guest's serial console (it garbles longer ones)."""
+    """The figures, in short lines (the guest's serial console wraps long ones)."""
     if "error" in figures:
         print(f"small-board check: {figures['error']}\n{figures['output']}")
         return
@@ -188,28 +185,21 @@ def print_figures(figures: dict[str, Any], slower: float | None) -> None:
 
 
 def in_vm(seconds: float) -> int:
-    """Boot the VM (as tests/vcan/run_in_vm.sh does, which checks the same tools) and run --inside."""
-    vng = shutil.which("vng", path=f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}")
-    kernels = sorted(Path("/boot").glob("vmlinuz-*"))
-    if vng is None or not kernels or shutil.which("qemu-system-x86_64") is None:
-        print("bench_small_board: needs vng (pip: virtme-ng), qemu-system-x86_64 and a /boot/vmlinuz-* kernel "
-              "with its modules: `make vm-setup` installs them; or run it where vcan0 exists", file=sys.stderr)
-        return 2
+    """Boot the VM of the vcan suite (tests/vcan/run_in_vm.sh: it checks its tools and says what is
+    missing) and run this bench in it, with the host's time of the fixed workload."""
     host_s = python_workload_s()
-    inner = (f"modprobe vcan && ip link add dev vcan0 type vcan && ip link set up vcan0 && cd {shlex.quote(str(REPO))}"
-             f" && PYTHONDONTWRITEBYTECODE=1 {shlex.quote(sys.executable)} bench/bench_small_board.py --inside"
-             f" --seconds {seconds} --host-workload-s {host_s}")
-    print(f"booting {kernels[-1]} (about 25 s, then the daemon's start-up in the guest)", file=sys.stderr)
-    env = {**os.environ, "PATH": f"{Path(vng).parent}:{os.environ.get('PATH', '')}"}
-    return subprocess.run([vng, "-r", str(kernels[-1]), "--disable-kvm", "--memory", "2G", "--cpus", "2", "--rwdir",
-                           str(REPO), "--exec", inner], env=env).returncode
+    command = (f"{shlex.quote(sys.executable)} bench/bench_small_board.py --seconds {seconds} "
+               f"--host-workload-s {host_s}")
+    print("then the daemon's start-up in the guest: about a minute", file=sys.stderr)
+    return subprocess.run(["bash", str(REPO / "tests" / "vcan" / "run_in_vm.sh")],
+                          env={**os.environ, "NEUROTRACK_PYTHON": sys.executable, "NEUROTRACK_VM_COMMAND": command},
+                          ).returncode
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=20.0, help="of tracking measured (default 20)")
     parser.add_argument("--in-vm", action="store_true", help="boot the Debian kernel under QEMU and run there")
-    parser.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--host-workload-s", type=float, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.in_vm:

@@ -2,6 +2,7 @@
 # Boot a real Linux kernel with vcan under QEMU (virtme-ng) and run the vcan suite in it.
 #
 #   tests/vcan/run_in_vm.sh [extra pytest arguments]
+#   NEUROTRACK_VM_COMMAND='python bench/...' tests/vcan/run_in_vm.sh   another command in the guest
 #
 # The guest sees the host's root file system (the repository is writable through
 # --rwdir), creates vcan0, and runs `pytest -m vcan tests/vcan` with this host's
@@ -48,7 +49,11 @@ done
 
 inner="modprobe vcan && ip link add dev vcan0 type vcan && ip link set up vcan0"
 inner+=" && cd $(printf '%q' "$repo")"
-inner+=" && PYTHONDONTWRITEBYTECODE=1 $(printf '%q' "$python") -m pytest -m vcan tests/vcan -p no:cacheprovider -ra${extra}"
+if [[ -n "${NEUROTRACK_VM_COMMAND:-}" ]]; then  # e.g. bench/bench_small_board.py --in-vm: run from the repository
+    inner+=" && PYTHONDONTWRITEBYTECODE=1 $NEUROTRACK_VM_COMMAND"
+else
+    inner+=" && PYTHONDONTWRITEBYTECODE=1 $(printf '%q' "$python") -m pytest -m vcan tests/vcan -p no:cacheprovider -ra${extra}"
+fi
 
 echo "run_in_vm.sh: booting $kernel (takes about 25 s)" >&2
 exec "$vng" -r "$kernel" --disable-kvm --memory 2G --cpus 2 --rwdir "$repo" --exec "$inner"
